@@ -1,0 +1,143 @@
+//! Typed settings from `config.toml`. Every key has a default that matches the
+//! shipped `config.toml` (a test keeps the two equal), so a missing file or a
+//! missing key means "the documented default".
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+/// The whole configuration of one cell.
+#[derive(Debug, Clone, PartialEq, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Settings {
+    /// File readers and writers.
+    pub io: IoSettings,
+}
+
+/// `[io]`: how files are read.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IoSettings {
+    /// STL corners closer than this (mm) become one vertex when a triangle
+    /// soup is welded into a mesh.
+    pub stl_weld_tolerance_mm: f64,
+}
+
+impl Default for IoSettings {
+    fn default() -> Self {
+        IoSettings {
+            stl_weld_tolerance_mm: mend_geometry::io::DEFAULT_WELD_TOLERANCE_MM,
+        }
+    }
+}
+
+/// Why the configuration could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file named on the command line or in MENDCELL_CONFIG is missing or unreadable.
+    #[error("cannot read config file {path}: {source}; pass --config FILE or fix MENDCELL_CONFIG")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// TOML syntax, an unknown key, or a value of the wrong type.
+    #[error("config file {path} is not valid: {message}")]
+    Parse { path: PathBuf, message: String },
+    /// A value outside its allowed range.
+    #[error("config file {path}: {key} = {value} is out of range: {expected}")]
+    OutOfRange {
+        path: PathBuf,
+        key: &'static str,
+        value: String,
+        expected: &'static str,
+    },
+}
+
+impl Settings {
+    /// Parses settings from TOML text; `path` names the source in errors.
+    pub fn from_toml(text: &str, path: &Path) -> Result<Settings, ConfigError> {
+        let settings: Settings = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.to_owned(),
+            message: e.to_string().trim_end().replace('\n', " "),
+        })?;
+        settings.validate(path)?;
+        Ok(settings)
+    }
+
+    /// Loads settings from a file.
+    pub fn load(path: &Path) -> Result<Settings, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Settings::from_toml(&text, path)
+    }
+
+    /// The configuration to use: `explicit` (--config), else the file in
+    /// `MENDCELL_CONFIG`, else `./config.toml` when present, else defaults.
+    pub fn discover(explicit: Option<&Path>) -> Result<(Settings, Option<PathBuf>), ConfigError> {
+        let chosen = explicit
+            .map(Path::to_path_buf)
+            .or_else(|| std::env::var_os("MENDCELL_CONFIG").map(PathBuf::from))
+            .or_else(|| {
+                let local = PathBuf::from("config.toml");
+                local.is_file().then_some(local)
+            });
+        match chosen {
+            Some(path) => Ok((Settings::load(&path)?, Some(path))),
+            None => Ok((Settings::default(), None)),
+        }
+    }
+
+    fn validate(&self, path: &Path) -> Result<(), ConfigError> {
+        let tol = self.io.stl_weld_tolerance_mm;
+        if !(tol.is_finite() && (0.0..=0.1).contains(&tol)) {
+            return Err(ConfigError::OutOfRange {
+                path: path.to_owned(),
+                key: "io.stl_weld_tolerance_mm",
+                value: tol.to_string(),
+                expected: "0 to 0.1 mm (larger merges real features of a part)",
+            });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_config_toml_parses_and_documents_the_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.toml");
+        let settings = Settings::load(&path).unwrap();
+        assert_eq!(settings, Settings::default());
+    }
+
+    #[test]
+    fn empty_file_means_defaults() {
+        assert_eq!(
+            Settings::from_toml("", Path::new("c.toml")).unwrap(),
+            Settings::default()
+        );
+    }
+
+    #[test]
+    fn unknown_keys_wrong_types_and_bad_values_are_named() {
+        let err = Settings::from_toml("[io]\nweld = 1\n", Path::new("c.toml")).unwrap_err();
+        assert!(err.to_string().contains("unknown field `weld`"), "{err}");
+        let err = Settings::from_toml("[io]\nstl_weld_tolerance_mm = \"x\"\n", Path::new("c.toml"))
+            .unwrap_err();
+        assert!(err.to_string().contains("c.toml is not valid"), "{err}");
+        let err = Settings::from_toml("[io]\nstl_weld_tolerance_mm = 5.0\n", Path::new("c.toml"))
+            .unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("io.stl_weld_tolerance_mm = 5 is out of range"),
+            "{err}"
+        );
+        let err = Settings::load(Path::new("/nonexistent/mendcell.toml")).unwrap_err();
+        assert!(matches!(err, ConfigError::Read { .. }), "{err}");
+    }
+}
