@@ -10,6 +10,7 @@
 
 pub mod cloud;
 pub mod io;
+pub mod kinematics;
 pub mod math;
 pub mod mesh;
 
