@@ -52,7 +52,8 @@ fn inspect_summarises_real_cad_scans_and_meshes() {
         lines[4]
     );
     assert!(
-        lines[5].starts_with("error: ") && lines[5].contains("line 2: the format line has no version"),
+        lines[5].starts_with("error: ")
+            && lines[5].contains("line 2: the format line has no version"),
         "{}",
         lines[5]
     );
