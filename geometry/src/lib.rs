@@ -9,10 +9,15 @@
 //! Frames: see `DESIGN.md`; transforms are named `target_from_source`.
 
 pub mod cloud;
+pub mod damage;
+pub mod gcode;
 pub mod io;
 pub mod kinematics;
 pub mod math;
 pub mod mesh;
+pub mod pipeline;
+pub mod registration;
+pub mod synth;
 
 pub use cloud::PointCloud;
 pub use mesh::TriMesh;

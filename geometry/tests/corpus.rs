@@ -100,6 +100,7 @@ fn ply_round_trip(ply: &io::Ply, encoding: Encoding, coordinate_type: Coordinate
         encoding,
         coordinate_type,
         comments: vec!["round trip".into()],
+        ..PlyWriteOptions::default()
     };
     let mut bytes = Vec::new();
     io::write_ply(&mut bytes, &ply.cloud, &ply.triangles, &options, name).unwrap();

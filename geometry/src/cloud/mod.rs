@@ -1,5 +1,13 @@
-//! Point clouds: positions with optional per-point attributes. Later issues add
-//! crop, colour filter, outliers, flood fill, normals and sampling here.
+//! Point clouds: positions with optional per-point attributes, and the
+//! cleaning steps of thesis §3.3 (crop, colour filter, outliers, flood fill),
+//! normals (§3.8.2) and sampling.
+
+pub mod filter;
+pub mod index;
+pub mod normals;
+pub mod sampling;
+
+pub use index::PointIndex;
 
 use crate::math::{Aabb, Point3, Vector3};
 
@@ -67,6 +75,60 @@ impl PointCloud {
         check("alpha", self.alpha.as_ref().map(Vec::len))?;
         check("confidence", self.confidence.as_ref().map(Vec::len))?;
         Ok(())
+    }
+
+    /// The points at `indices`, with their attributes, in that order.
+    pub fn select(&self, indices: &[usize]) -> PointCloud {
+        fn pick<T: Copy>(v: &Option<Vec<T>>, indices: &[usize]) -> Option<Vec<T>> {
+            v.as_ref().map(|v| indices.iter().map(|&i| v[i]).collect())
+        }
+        PointCloud {
+            points: indices.iter().map(|&i| self.points[i]).collect(),
+            normals: pick(&self.normals, indices),
+            colors: pick(&self.colors, indices),
+            alpha: pick(&self.alpha, indices),
+            confidence: pick(&self.confidence, indices),
+        }
+    }
+
+    /// The points whose flag is set.
+    pub fn filter_by(&self, keep: &[bool]) -> PointCloud {
+        let indices: Vec<usize> = keep
+            .iter()
+            .enumerate()
+            .filter(|(_, &k)| k)
+            .map(|(i, _)| i)
+            .collect();
+        self.select(&indices)
+    }
+
+    /// Appends `other` (attributes kept only when both clouds have them).
+    pub fn extend(&mut self, other: &PointCloud) {
+        fn join<T: Copy>(a: &mut Option<Vec<T>>, b: &Option<Vec<T>>, was_empty: bool) {
+            match (a.as_mut(), b) {
+                (Some(a), Some(b)) => a.extend_from_slice(b),
+                (None, Some(b)) if was_empty => *a = Some(b.clone()),
+                _ => *a = None,
+            }
+        }
+        let was_empty = self.points.is_empty();
+        join(&mut self.normals, &other.normals, was_empty);
+        join(&mut self.colors, &other.colors, was_empty);
+        join(&mut self.alpha, &other.alpha, was_empty);
+        join(&mut self.confidence, &other.confidence, was_empty);
+        self.points.extend_from_slice(&other.points);
+    }
+
+    /// Applies a rigid transform to points and normals.
+    pub fn transform(&mut self, target_from_source: &crate::math::Isometry3) {
+        for p in &mut self.points {
+            *p = target_from_source * *p;
+        }
+        if let Some(normals) = &mut self.normals {
+            for n in normals {
+                *n = target_from_source.rotation * *n;
+            }
+        }
     }
 
     /// Bytes held by the decoded arrays (used to check reader memory bounds).

@@ -235,6 +235,9 @@ pub struct PlyWriteOptions {
     pub encoding: Encoding,
     pub coordinate_type: CoordinateType,
     pub comments: Vec<String>,
+    /// Extra per-vertex `int` properties written after the standard ones
+    /// (e.g. `region` on a damage cloud): name and one value per vertex.
+    pub extra_int_properties: Vec<(String, Vec<i32>)>,
 }
 
 impl Default for PlyWriteOptions {
@@ -243,6 +246,7 @@ impl Default for PlyWriteOptions {
             encoding: Encoding::BinaryLittleEndian,
             coordinate_type: CoordinateType::F32,
             comments: vec!["written by mendcell".to_owned()],
+            extra_int_properties: Vec::new(),
         }
     }
 }
@@ -1348,6 +1352,19 @@ pub fn write_ply<W: Write>(
     if n > i32::MAX as usize {
         return Err(invalid(format!("{n} vertices do not fit PLY int indices")));
     }
+    for (name, values) in &options.extra_int_properties {
+        if values.len() != n {
+            return Err(invalid(format!(
+                "extra property '{name}' has {} values for {n} vertices",
+                values.len()
+            )));
+        }
+        if name.is_empty() || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
+            return Err(invalid(format!(
+                "extra property name '{name}' must be letters, digits or '_'"
+            )));
+        }
+    }
     if let Some(bad) = triangles.iter().flatten().find(|&&i| i as usize >= n) {
         return Err(invalid(format!("a triangle refers to vertex {bad} of {n}")));
     }
@@ -1400,6 +1417,9 @@ pub fn write_ply<W: Write>(
     if cloud.confidence.is_some() {
         head.push_str("property float confidence\n");
     }
+    for (name, _) in &options.extra_int_properties {
+        head.push_str(&format!("property int {name}\n"));
+    }
     if !triangles.is_empty() {
         head.push_str(&format!(
             "element face {}\nproperty list uchar int vertex_indices\n",
@@ -1445,6 +1465,9 @@ pub fn write_ply<W: Write>(
                 }
                 if let Some(q) = &cloud.confidence {
                     let _ = write!(line, " {}", q[i]);
+                }
+                for (_, values) in &options.extra_int_properties {
+                    let _ = write!(line, " {}", values[i]);
                 }
                 line.push('\n');
                 w.write_all(line.as_bytes()).map_err(io)?;
@@ -1499,6 +1522,9 @@ pub fn write_ply<W: Write>(
                 }
                 if let Some(q) = &cloud.confidence {
                     put!(q[i]);
+                }
+                for (_, values) in &options.extra_int_properties {
+                    put!(values[i]);
                 }
                 if buf.len() >= CHUNK_BYTES {
                     w.write_all(&buf).map_err(io)?;

@@ -1,0 +1,288 @@
+//! Alignment of the nominal onto the scan with no initial guess (thesis
+//! §3.4, in-situ: the scan stays put, the result is `machine_from_nominal`).
+//!
+//! The part sits on the plate at any yaw, tilted up to ~10°, its base unseen
+//! and up to 15% of what is seen damaged. Hypotheses: every yaw step about
+//! the machine z axis (nominal base down) plus the four proper rotations that
+//! map the nominal's principal axes onto the scan's; each is refined by a
+//! short coarse ICP on a voxel-thinned scan, the best by trimmed residual and
+//! inlier share is refined coarse-to-fine. ICP moves the scan onto samples
+//! of the nominal (whose normals are exact, from the CAD faces) and the
+//! result is inverted; the scan itself is never moved.
+
+use nalgebra::{Matrix3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion};
+use rayon::prelude::*;
+
+use super::icp::{icp_point_to_plane, IcpConfig, IcpResult, Target};
+use crate::cloud::filter::voxel_downsample;
+use crate::cloud::{PointCloud, PointIndex};
+use crate::math::{Isometry3, Point3, Vector3};
+
+/// Alignment settings (config.toml `[align]`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AlignConfig {
+    /// Voxel for the hypothesis search (mm).
+    pub coarse_voxel_mm: f64,
+    /// Voxel for the intermediate refinement (mm).
+    pub medium_voxel_mm: f64,
+    /// Yaw hypotheses: 360° / this.
+    pub yaw_steps: usize,
+    /// An alignment whose inlier RMS is above this is refused (mm).
+    pub max_rms_mm: f64,
+    /// An alignment with fewer inliers than this share is refused.
+    pub min_inlier_fraction: f64,
+    /// Final ICP.
+    pub icp: IcpConfig,
+}
+
+impl Default for AlignConfig {
+    fn default() -> Self {
+        AlignConfig {
+            coarse_voxel_mm: 3.0,
+            medium_voxel_mm: 1.0,
+            yaw_steps: 24,
+            max_rms_mm: 0.6,
+            min_inlier_fraction: 0.6,
+            icp: IcpConfig::default(),
+        }
+    }
+}
+
+/// The nominal placed in the machine frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Alignment {
+    pub machine_from_nominal: Isometry3,
+    pub rms_mm: f64,
+    pub inlier_fraction: f64,
+    pub iterations: usize,
+    pub converged: bool,
+    pub hypotheses: usize,
+}
+
+/// Why a scan could not be aligned.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum AlignError {
+    #[error("only {points} scan points to align (need at least {needed}); check the scan and the cleaning settings")]
+    TooFewPoints { points: usize, needed: usize },
+    #[error("the nominal has no sampled surface points with normals; check the STL")]
+    EmptyNominal,
+    #[error(
+        "the scan does not match the nominal: best alignment has RMS {rms_mm:.3} mm (limit {max_rms_mm} mm) \
+         and {inlier_percent:.1}% inliers (need {min_percent:.0}%); check that the right part and nominal \
+         are loaded, the scan covers the part, and the cleaning kept the part"
+    )]
+    NoMatch {
+        rms_mm: f64,
+        max_rms_mm: f64,
+        inlier_percent: f64,
+        min_percent: f64,
+    },
+}
+
+fn principal_axes(points: &[Point3]) -> (Point3, Matrix3<f64>) {
+    let n = points.len().max(1) as f64;
+    let c = points.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
+    let mut cov = Matrix3::zeros();
+    for p in points {
+        let d = p.coords - c;
+        cov += d * d.transpose();
+    }
+    let eig = SymmetricEigen::new(cov / n);
+    // Columns sorted by decreasing eigenvalue.
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+    let mut axes = Matrix3::zeros();
+    for (k, &i) in order.iter().enumerate() {
+        axes.set_column(k, &eig.eigenvectors.column(i));
+    }
+    if axes.determinant() < 0.0 {
+        let flipped = -axes.column(2);
+        axes.set_column(2, &flipped);
+    }
+    (Point3::from(c), axes)
+}
+
+fn centroid(points: &[Point3]) -> Point3 {
+    Point3::from(
+        points.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / points.len().max(1) as f64,
+    )
+}
+
+/// Candidate `nominal_from_machine` poses.
+fn hypotheses(scan: &[Point3], nominal: &PointCloud, yaw_steps: usize) -> Vec<Isometry3> {
+    // The nominal's seen side: everything but the base facing the plate.
+    let normals = nominal.normals.as_deref().unwrap_or(&[]);
+    let visible: Vec<Point3> = nominal
+        .points
+        .iter()
+        .zip(normals)
+        .filter(|(_, n)| n.z > -0.5)
+        .map(|(p, _)| *p)
+        .collect();
+    let nominal_centre = centroid(if visible.is_empty() {
+        &nominal.points
+    } else {
+        &visible
+    });
+    let scan_centre = centroid(scan);
+    let mut out = Vec::new();
+    // machine_from_nominal = T(scan_centre) R T(-nominal_centre); we need its inverse.
+    let pose = |r: UnitQuaternion<f64>| {
+        let machine_from_nominal =
+            Translation3::from(scan_centre.coords) * r * Translation3::from(-nominal_centre.coords);
+        machine_from_nominal.inverse()
+    };
+    for k in 0..yaw_steps.max(1) {
+        let yaw = std::f64::consts::TAU * k as f64 / yaw_steps.max(1) as f64;
+        out.push(pose(UnitQuaternion::from_axis_angle(
+            &Vector3::z_axis(),
+            yaw,
+        )));
+    }
+    let (_, scan_axes) = principal_axes(scan);
+    let (_, nominal_axes) = principal_axes(&nominal.points);
+    for signs in [
+        [1.0, 1.0, 1.0],
+        [-1.0, -1.0, 1.0],
+        [-1.0, 1.0, -1.0],
+        [1.0, -1.0, -1.0],
+    ] {
+        let flip = Matrix3::from_diagonal(&Vector3::new(signs[0], signs[1], signs[2]));
+        let r = scan_axes * flip * nominal_axes.transpose();
+        let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+        out.push(pose(q));
+    }
+    out
+}
+
+/// Trimmed score of an ICP result: lower is better.
+fn score(result: &IcpResult) -> f64 {
+    if result.inlier_fraction <= 0.0 {
+        return f64::INFINITY;
+    }
+    result.rms_mm / result.inlier_fraction.powi(2)
+}
+
+/// Places the nominal in the machine frame from scratch.
+pub fn align(
+    scan: &[Point3],
+    nominal: &PointCloud,
+    config: &AlignConfig,
+) -> Result<Alignment, AlignError> {
+    const MIN_POINTS: usize = 100;
+    if scan.len() < MIN_POINTS {
+        return Err(AlignError::TooFewPoints {
+            points: scan.len(),
+            needed: MIN_POINTS,
+        });
+    }
+    let Some(normals) = nominal
+        .normals
+        .as_deref()
+        .filter(|n| n.len() == nominal.len() && !n.is_empty())
+    else {
+        return Err(AlignError::EmptyNominal);
+    };
+    let index = PointIndex::new(&nominal.points);
+    let target = Target {
+        points: &nominal.points,
+        normals,
+        index: &index,
+    };
+    let scan_cloud = PointCloud::from_points(scan.to_vec());
+    let coarse = voxel_downsample(&scan_cloud, config.coarse_voxel_mm).points;
+    let medium = voxel_downsample(&scan_cloud, config.medium_voxel_mm).points;
+
+    let coarse_icp = IcpConfig {
+        max_correspondence_mm: 15.0,
+        tukey_scale_mm: 6.0,
+        min_scale_mm: 1.0,
+        max_iterations: 25,
+        translation_tolerance_mm: 1e-3,
+        rotation_tolerance_rad: 1e-5,
+        ..config.icp
+    };
+    let candidates = hypotheses(scan, nominal, config.yaw_steps);
+    let tried = candidates.len();
+    let best = candidates
+        .into_par_iter()
+        .map(|start| icp_point_to_plane(&coarse, &target, start, &coarse_icp))
+        .min_by(|a, b| score(a).total_cmp(&score(b)))
+        .ok_or(AlignError::EmptyNominal)?;
+
+    let medium_icp = IcpConfig {
+        max_correspondence_mm: 4.0,
+        tukey_scale_mm: 2.0,
+        min_scale_mm: 0.5,
+        max_iterations: 30,
+        ..config.icp
+    };
+    let mid = icp_point_to_plane(&medium, &target, best.target_from_source, &medium_icp);
+    let fine = icp_point_to_plane(scan, &target, mid.target_from_source, &config.icp);
+    finish(fine, best.iterations + mid.iterations, tried, config)
+}
+
+/// Refines a known alignment using only the scan points flagged in `use_point`
+/// (the second pass, with the damaged points left out).
+pub fn refine(
+    scan: &[Point3],
+    use_point: &[bool],
+    nominal: &PointCloud,
+    machine_from_nominal: &Isometry3,
+    config: &AlignConfig,
+) -> Result<Alignment, AlignError> {
+    let kept: Vec<Point3> = scan
+        .iter()
+        .zip(use_point)
+        .filter(|(_, &u)| u)
+        .map(|(p, _)| *p)
+        .collect();
+    if kept.len() < 100 {
+        return Err(AlignError::TooFewPoints {
+            points: kept.len(),
+            needed: 100,
+        });
+    }
+    let Some(normals) = nominal
+        .normals
+        .as_deref()
+        .filter(|n| n.len() == nominal.len() && !n.is_empty())
+    else {
+        return Err(AlignError::EmptyNominal);
+    };
+    let index = PointIndex::new(&nominal.points);
+    let target = Target {
+        points: &nominal.points,
+        normals,
+        index: &index,
+    };
+    let fine = icp_point_to_plane(&kept, &target, machine_from_nominal.inverse(), &config.icp);
+    finish(fine, 0, 0, config)
+}
+
+fn finish(
+    fine: IcpResult,
+    earlier_iterations: usize,
+    tried: usize,
+    config: &AlignConfig,
+) -> Result<Alignment, AlignError> {
+    if fine.rms_mm.is_nan()
+        || fine.rms_mm > config.max_rms_mm
+        || fine.inlier_fraction < config.min_inlier_fraction
+    {
+        return Err(AlignError::NoMatch {
+            rms_mm: fine.rms_mm,
+            max_rms_mm: config.max_rms_mm,
+            inlier_percent: fine.inlier_fraction * 100.0,
+            min_percent: config.min_inlier_fraction * 100.0,
+        });
+    }
+    Ok(Alignment {
+        machine_from_nominal: fine.target_from_source.inverse(),
+        rms_mm: fine.rms_mm,
+        inlier_fraction: fine.inlier_fraction,
+        iterations: earlier_iterations + fine.iterations,
+        converged: fine.converged,
+        hypotheses: tried,
+    })
+}

@@ -1,0 +1,9 @@
+//! Registration: merging views into the machine frame, aligning the nominal
+//! onto the scan (thesis §3.2, §3.4).
+
+pub mod global;
+pub mod icp;
+pub mod merge;
+
+pub use global::{align, refine, AlignConfig, AlignError, Alignment};
+pub use icp::{icp_point_to_plane, IcpConfig, IcpResult, Target};
