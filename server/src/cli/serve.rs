@@ -1,0 +1,110 @@
+//! `mendcell serve`, `mendcell token create`, `mendcell user add`.
+
+use std::io::{BufRead, Write};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::Context;
+
+use crate::app::{shutdown_signal, Application};
+use crate::auth::{hash_password, new_secret, Role};
+use crate::config::Settings;
+use crate::jobs::runner::NotBuiltExecutor;
+use crate::store::Store;
+
+fn apply_overrides(settings: &mut Settings, bind: Option<String>, data_dir: Option<PathBuf>) {
+    if let Some(bind) = bind {
+        settings.server.bind = bind;
+    }
+    if let Some(dir) = data_dir {
+        settings.server.data_dir = dir;
+    }
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")
+}
+
+/// Runs the daemon until Ctrl-C or SIGTERM.
+pub fn serve(
+    mut settings: Settings,
+    bind: Option<String>,
+    data_dir: Option<PathBuf>,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
+    apply_overrides(&mut settings, bind, data_dir);
+    let _ = tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+    runtime()?.block_on(async {
+        let app = Application::build(settings, Arc::new(NotBuiltExecutor))
+            .await
+            .context("cannot start the daemon")?;
+        // Tests and scripts read this line to find the port.
+        writeln!(out, "mendcell listening on http://{}", app.addr())?;
+        out.flush()?;
+        app.run_until_stopped(shutdown_signal())
+            .await
+            .context("the daemon stopped with an error")
+    })
+}
+
+async fn open_store(settings: &Settings) -> anyhow::Result<Store> {
+    std::fs::create_dir_all(&settings.server.data_dir).with_context(|| {
+        format!(
+            "cannot create the data directory {}",
+            settings.server.data_dir.display()
+        )
+    })?;
+    Ok(Store::open(&settings.database.url, &settings.server.data_dir).await?)
+}
+
+/// Creates an API token and prints it once.
+pub fn token_create(
+    mut settings: Settings,
+    role: &str,
+    name: &str,
+    data_dir: Option<PathBuf>,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
+    apply_overrides(&mut settings, None, data_dir);
+    let role: Role = role.parse()?;
+    anyhow::ensure!(!name.trim().is_empty(), "--name must not be empty");
+    runtime()?.block_on(async {
+        let store = open_store(&settings).await?;
+        let (secret, hash) = new_secret()?;
+        store.add_token(name, role.as_str(), &hash).await?;
+        store.close().await;
+        writeln!(out, "{secret}")?;
+        Ok(())
+    })
+}
+
+/// Adds a user; the password is the first line of stdin.
+pub fn user_add(
+    mut settings: Settings,
+    role: &str,
+    name: &str,
+    data_dir: Option<PathBuf>,
+    input: &mut dyn BufRead,
+) -> anyhow::Result<()> {
+    apply_overrides(&mut settings, None, data_dir);
+    let role: Role = role.parse()?;
+    anyhow::ensure!(!name.trim().is_empty(), "--name must not be empty");
+    let mut password = String::new();
+    input
+        .read_line(&mut password)
+        .context("cannot read the password from stdin")?;
+    let password = password.trim_end_matches(['\r', '\n']);
+    let hash = hash_password(password)?;
+    runtime()?.block_on(async {
+        let store = open_store(&settings).await?;
+        store.add_user(name, role.as_str(), &hash).await?;
+        store.close().await;
+        Ok(())
+    })
+}

@@ -1,0 +1,56 @@
+//! Everything the cell announces, as one typed enum on a broadcast channel.
+//! WebSocket clients subscribe to topics: `jobs` (every job event),
+//! `job:<id>` (one job) and `cell` (status, e-stop).
+
+use serde::Serialize;
+
+use crate::store::{JobRecord, TransitionRecord};
+
+/// One announcement. Serialized as `{"type": "...", ...}`.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum CellEvent {
+    /// A job was created.
+    JobCreated { job: JobRecord },
+    /// A job moved; the transition is already persisted.
+    JobTransition {
+        job_id: i64,
+        transition: TransitionRecord,
+    },
+    /// A running step reports progress.
+    StepProgress {
+        job_id: i64,
+        step: String,
+        stage: String,
+        /// 0 to 1.
+        fraction: f64,
+    },
+    /// The e-stop was triggered.
+    EStop { by: String },
+}
+
+impl CellEvent {
+    /// Whether a subscriber to `topic` receives this event.
+    pub fn matches(&self, topic: &str) -> bool {
+        let job = match self {
+            CellEvent::JobCreated { job } => Some(job.id),
+            CellEvent::JobTransition { job_id, .. } | CellEvent::StepProgress { job_id, .. } => {
+                Some(*job_id)
+            }
+            CellEvent::EStop { .. } => None,
+        };
+        match job {
+            Some(id) => topic == "jobs" || topic.strip_prefix("job:") == Some(&id.to_string()),
+            None => topic == "cell",
+        }
+    }
+}
+
+/// Whether `topic` is one clients may subscribe to.
+pub fn valid_topic(topic: &str) -> bool {
+    topic == "jobs"
+        || topic == "cell"
+        || topic
+            .strip_prefix("job:")
+            .is_some_and(|id| id.parse::<i64>().is_ok())
+}

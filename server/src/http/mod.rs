@@ -1,0 +1,105 @@
+//! The HTTP API under `/api/v1`: REST, the WebSocket event feed and the
+//! OpenAPI document. Handlers parse and check input, call the runner or the
+//! store, and answer JSON; every error has the shape
+//! `{"error": {"code": "...", "message": "..."}}`.
+
+mod auth;
+mod error;
+mod events;
+mod jobs;
+pub mod openapi;
+
+use std::sync::Arc;
+
+use axum::extract::DefaultBodyLimit;
+use axum::routing::{get, post, MethodRouter};
+use axum::{Json, Router};
+use tokio::sync::{broadcast, watch};
+
+pub use auth::Caller;
+pub use error::{ApiError, ErrorBody};
+
+use crate::events::CellEvent;
+use crate::jobs::Runner;
+
+/// What every handler can reach.
+#[derive(Clone)]
+pub struct AppState {
+    pub runner: Runner,
+    pub events: broadcast::Sender<CellEvent>,
+    /// Flips to `true` when the daemon stops: WebSocket feeds close.
+    pub stopping: watch::Receiver<bool>,
+    /// STL weld tolerance for validating uploads, mm.
+    pub weld_tolerance_mm: f64,
+    pub max_upload_bytes: usize,
+    pub cors_origins: Arc<Vec<String>>,
+}
+
+/// Every route: method, path, handler. The router is built from this table
+/// and a test checks that each entry is in the OpenAPI document.
+fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
+    vec![
+        ("GET", "/healthz", get(healthz)),
+        ("GET", "/api/v1/openapi.json", get(openapi_json)),
+        ("POST", "/api/v1/login", post(auth::login)),
+        ("GET", "/api/v1/jobs", get(jobs::list_jobs)),
+        ("POST", "/api/v1/jobs", post(jobs::create_job)),
+        ("GET", "/api/v1/jobs/{id}", get(jobs::get_job)),
+        ("POST", "/api/v1/jobs/{id}/{action}", post(jobs::job_action)),
+        (
+            "GET",
+            "/api/v1/jobs/{id}/artifacts/{artifact_id}",
+            get(jobs::download_artifact),
+        ),
+        ("GET", "/api/v1/cell/status", get(jobs::cell_status)),
+        ("POST", "/api/v1/cell/estop", post(jobs::estop)),
+        ("GET", "/api/v1/events", get(events::events)),
+    ]
+}
+
+/// (method, path) of every route.
+pub fn routes() -> Vec<(&'static str, &'static str)> {
+    route_table().into_iter().map(|(m, p, _)| (m, p)).collect()
+}
+
+/// The application's router.
+pub fn router(state: AppState) -> Router {
+    let mut router = Router::new();
+    for (_, path, handler) in route_table() {
+        router = router.route(path, handler);
+    }
+    let mut router = router
+        .fallback(|| async { ApiError::not_found("no such route; see /api/v1/openapi.json") })
+        .layer(DefaultBodyLimit::max(state.max_upload_bytes));
+    if !state.cors_origins.is_empty() {
+        let origins: Vec<axum::http::HeaderValue> = state
+            .cors_origins
+            .iter()
+            .filter_map(|o| o.parse().ok())
+            .collect();
+        router = router.layer(
+            tower_http::cors::CorsLayer::new()
+                .allow_origin(origins)
+                .allow_methods([axum::http::Method::GET, axum::http::Method::POST])
+                .allow_headers([
+                    axum::http::header::AUTHORIZATION,
+                    axum::http::header::CONTENT_TYPE,
+                ]),
+        );
+    }
+    router.with_state(state)
+}
+
+/// Liveness: answers without authentication.
+#[utoipa::path(get, path = "/healthz", tag = "cell",
+    responses((status = 200, description = "the daemon is up", body = Object)))]
+pub async fn healthz() -> Json<serde_json::Value> {
+    Json(serde_json::json!({ "status": "ok", "version": env!("CARGO_PKG_VERSION") }))
+}
+
+/// This document.
+#[utoipa::path(get, path = "/api/v1/openapi.json", tag = "cell",
+    responses((status = 200, description = "the OpenAPI 3 document", body = Object)))]
+pub async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
+    Json(openapi::document())
+}

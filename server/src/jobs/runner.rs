@@ -1,0 +1,539 @@
+//! The runner: the only code that does job I/O. It applies an event through
+//! [`step`], writes the transition (and the artifacts it produced) in one
+//! database transaction, and only then carries out the actions: announce,
+//! run a step through the [`StepExecutor`], cancel it, stop the hardware,
+//! advance to the next step.
+//!
+//! Transitions are serialised by one lock, so the state a transition starts
+//! from is the state in the database. A step's result carries the attempt
+//! that started it; a result from a cancelled attempt is dropped.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
+use futures_util::future::BoxFuture;
+use tokio::sync::{broadcast, Mutex, Semaphore};
+
+use super::state::{step, Action, Event, Rejected, Step};
+use crate::artifacts::{ArtifactError, ArtifactStore};
+use crate::events::CellEvent;
+use crate::store::{ArtifactRecord, JobRecord, NewTransition, Store, StoreError, TransitionRecord};
+
+/// Why an event could not be applied.
+#[derive(Debug, thiserror::Error)]
+pub enum RunnerError {
+    /// The state machine refused the event; nothing changed.
+    #[error(transparent)]
+    Rejected(#[from] Rejected),
+    #[error("no job with id {0}")]
+    NoSuchJob(i64),
+    #[error(transparent)]
+    Store(StoreError),
+    #[error(transparent)]
+    Artifact(#[from] ArtifactError),
+}
+
+impl From<StoreError> for RunnerError {
+    fn from(e: StoreError) -> Self {
+        match e {
+            StoreError::NoSuchJob(id) => RunnerError::NoSuchJob(id),
+            other => RunnerError::Store(other),
+        }
+    }
+}
+
+/// A file a step produced, not yet stored.
+#[derive(Debug, Clone)]
+pub struct NewArtifact {
+    pub kind: String,
+    pub name: String,
+    pub bytes: Vec<u8>,
+}
+
+/// What a successful step hands back.
+#[derive(Debug, Clone, Default)]
+pub struct StepOutput {
+    pub artifacts: Vec<NewArtifact>,
+}
+
+/// Why a step failed, in words for the operator.
+#[derive(Debug, Clone, thiserror::Error)]
+#[error("{0}")]
+pub struct StepError(pub String);
+
+/// Everything a step gets to work with.
+#[derive(Clone)]
+pub struct StepContext {
+    pub job_id: i64,
+    pub step: Step,
+    pub parameters: serde_json::Value,
+    /// The job's artifacts so far (the nominal STL first), to read inputs.
+    pub inputs: Vec<ArtifactRecord>,
+    pub artifacts: ArtifactStore,
+    events: broadcast::Sender<CellEvent>,
+}
+
+impl StepContext {
+    /// Reports progress (stage name, fraction 0–1) to subscribers.
+    pub fn progress(&self, stage: &str, fraction: f64) {
+        // No subscriber is not an error.
+        let _ = self.events.send(CellEvent::StepProgress {
+            job_id: self.job_id,
+            step: self.step.to_string(),
+            stage: stage.to_owned(),
+            fraction: fraction.clamp(0.0, 1.0),
+        });
+    }
+}
+
+/// Runs steps. Geometry steps should run their pure code through
+/// [`spawn_blocking_in_span`]; hardware steps talk to the drivers.
+pub trait StepExecutor: Send + Sync + 'static {
+    /// Runs one step to completion. Dropping the future cancels it.
+    fn run(&self, ctx: StepContext) -> BoxFuture<'static, Result<StepOutput, StepError>>;
+    /// Brings motion and the arc to a safe stop now.
+    fn stop_hardware(&self) -> BoxFuture<'static, ()>;
+}
+
+/// Runs blocking work on tokio's blocking pool inside the caller's tracing span.
+pub fn spawn_blocking_in_span<F, R>(f: F) -> tokio::task::JoinHandle<R>
+where
+    F: FnOnce() -> R + Send + 'static,
+    R: Send + 'static,
+{
+    let span = tracing::Span::current();
+    tokio::task::spawn_blocking(move || span.in_scope(f))
+}
+
+/// What a [`ScriptedExecutor`] does for a step.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Script {
+    /// Succeed with one small JSON artifact `<step>.json`.
+    Succeed,
+    /// Fail with this reason.
+    Fail(String),
+    /// Wait until [`ScriptedExecutor::release`] is called for the step, then succeed.
+    Block,
+}
+
+/// An executor for tests and dry runs: each step does what its script says.
+#[derive(Default)]
+pub struct ScriptedExecutor {
+    scripts: std::sync::Mutex<HashMap<Step, Script>>,
+    gates: std::sync::Mutex<HashMap<Step, Arc<Semaphore>>>,
+    calls: std::sync::Mutex<Vec<Step>>,
+    hardware_stops: AtomicU64,
+}
+
+impl ScriptedExecutor {
+    /// Every step succeeds unless scripted otherwise.
+    pub fn new() -> ScriptedExecutor {
+        ScriptedExecutor::default()
+    }
+
+    /// Sets what `step` does from now on.
+    pub fn script(&self, step: Step, script: Script) {
+        if let Ok(mut scripts) = self.scripts.lock() {
+            scripts.insert(step, script);
+        }
+    }
+
+    /// Lets one blocked run of `step` finish.
+    pub fn release(&self, step: Step) {
+        self.gate(step).add_permits(1);
+    }
+
+    /// Steps run so far, in order.
+    pub fn calls(&self) -> Vec<Step> {
+        self.calls.lock().map(|c| c.clone()).unwrap_or_default()
+    }
+
+    /// How often the hardware was told to stop.
+    pub fn hardware_stops(&self) -> u64 {
+        self.hardware_stops.load(Ordering::SeqCst)
+    }
+
+    fn gate(&self, step: Step) -> Arc<Semaphore> {
+        match self.gates.lock() {
+            Ok(mut gates) => gates
+                .entry(step)
+                .or_insert_with(|| Arc::new(Semaphore::new(0)))
+                .clone(),
+            Err(_) => Arc::new(Semaphore::new(0)),
+        }
+    }
+}
+
+impl StepExecutor for ScriptedExecutor {
+    fn run(&self, ctx: StepContext) -> BoxFuture<'static, Result<StepOutput, StepError>> {
+        let script = self
+            .scripts
+            .lock()
+            .ok()
+            .and_then(|s| s.get(&ctx.step).cloned())
+            .unwrap_or(Script::Succeed);
+        let attempt = match self.calls.lock() {
+            Ok(mut calls) => {
+                calls.push(ctx.step);
+                calls.len()
+            }
+            Err(_) => 0,
+        };
+        let gate = self.gate(ctx.step);
+        Box::pin(async move {
+            ctx.progress("started", 0.0);
+            match script {
+                Script::Fail(reason) => return Err(StepError(reason)),
+                Script::Block => {
+                    let permit = gate
+                        .acquire()
+                        .await
+                        .map_err(|_| StepError("scripted gate closed".into()))?;
+                    permit.forget();
+                }
+                Script::Succeed => {}
+            }
+            ctx.progress("done", 1.0);
+            let body = serde_json::json!({"job": ctx.job_id, "step": ctx.step, "attempt": attempt});
+            Ok(StepOutput {
+                artifacts: vec![NewArtifact {
+                    kind: "report".into(),
+                    name: format!("{}.json", ctx.step),
+                    bytes: body.to_string().into_bytes(),
+                }],
+            })
+        })
+    }
+
+    fn stop_hardware(&self) -> BoxFuture<'static, ()> {
+        self.hardware_stops.fetch_add(1, Ordering::SeqCst);
+        Box::pin(async {})
+    }
+}
+
+/// The executor `mendcell serve` uses until the geometry and hardware steps
+/// exist (issues #3, #4, #7): every step fails and says so.
+pub struct NotBuiltExecutor;
+
+impl StepExecutor for NotBuiltExecutor {
+    fn run(&self, ctx: StepContext) -> BoxFuture<'static, Result<StepOutput, StepError>> {
+        Box::pin(async move {
+            Err(StepError(format!(
+                "step `{}` is not available in this build yet (issues #3, #4, #7); abort the job",
+                ctx.step
+            )))
+        })
+    }
+    fn stop_hardware(&self) -> BoxFuture<'static, ()> {
+        Box::pin(async {})
+    }
+}
+
+struct Running {
+    attempt: u64,
+    task: tokio::task::AbortHandle,
+}
+
+struct Inner {
+    store: Store,
+    artifacts: ArtifactStore,
+    executor: Arc<dyn StepExecutor>,
+    events: broadcast::Sender<CellEvent>,
+    /// Held while a transition is decided, written and its actions started.
+    apply: Mutex<HashMap<i64, Running>>,
+    next_attempt: AtomicU64,
+}
+
+/// Applies events to jobs. Cheap to clone.
+#[derive(Clone)]
+pub struct Runner {
+    inner: Arc<Inner>,
+}
+
+/// Who did something, as written in `transitions.who`.
+pub const RUNNER: &str = "runner";
+
+impl Runner {
+    pub fn new(
+        store: Store,
+        artifacts: ArtifactStore,
+        executor: Arc<dyn StepExecutor>,
+        events: broadcast::Sender<CellEvent>,
+    ) -> Runner {
+        Runner {
+            inner: Arc::new(Inner {
+                store,
+                artifacts,
+                executor,
+                events,
+                apply: Mutex::new(HashMap::new()),
+                next_attempt: AtomicU64::new(1),
+            }),
+        }
+    }
+
+    pub fn store(&self) -> &Store {
+        &self.inner.store
+    }
+
+    pub fn artifacts(&self) -> &ArtifactStore {
+        &self.inner.artifacts
+    }
+
+    /// Announces an event to subscribers (nobody listening is fine).
+    pub fn announce(&self, event: CellEvent) {
+        let _ = self.inner.events.send(event);
+    }
+
+    /// Applies `event` to job `job_id` on behalf of `who`, persists the
+    /// transition and carries out its actions. Returns the transition (the
+    /// first, when the runner advanced by itself afterwards).
+    pub async fn apply(
+        &self,
+        job_id: i64,
+        event: Event,
+        who: &str,
+        why: &str,
+    ) -> Result<TransitionRecord, RunnerError> {
+        let mut running = self.inner.apply.lock().await;
+        self.apply_locked(&mut running, job_id, event, who, why)
+            .await
+    }
+
+    /// At start-up: every job that was in progress becomes `interrupted`
+    /// (hardware stopped) and waits for an operator. Returns how many.
+    pub async fn recover(&self) -> Result<usize, RunnerError> {
+        let in_progress = self
+            .inner
+            .store
+            .jobs_in(&[
+                "running",
+                "scanned",
+                "aligned",
+                "extracted",
+                "prepared",
+                "machined",
+            ])
+            .await?;
+        let mut running = self.inner.apply.lock().await;
+        for job in &in_progress {
+            self.apply_locked(
+                &mut running,
+                job.id,
+                Event::DaemonRestarted,
+                "daemon",
+                "the daemon stopped while the job was in progress; retry or abort",
+            )
+            .await?;
+        }
+        Ok(in_progress.len())
+    }
+
+    /// E-stop: hardware stops first, then every running job is aborted.
+    pub async fn estop(&self, who: &str) -> Result<Vec<i64>, RunnerError> {
+        self.inner.executor.stop_hardware().await;
+        self.announce(CellEvent::EStop { by: who.to_owned() });
+        let jobs = self.inner.store.jobs_in(&["running"]).await?;
+        let mut aborted = Vec::new();
+        for job in jobs {
+            match self.apply(job.id, Event::Abort, who, "e-stop").await {
+                Ok(_) => aborted.push(job.id),
+                Err(RunnerError::Rejected(_)) => {} // finished meanwhile
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(aborted)
+    }
+
+    /// Graceful stop: waits for the transition being written, cancels every
+    /// running step and stops the hardware. The jobs stay `running` in the
+    /// database and come back `interrupted` at the next start.
+    pub async fn shutdown(&self) {
+        let mut running = self.inner.apply.lock().await;
+        let had_steps = !running.is_empty();
+        for (_, r) in running.drain() {
+            r.task.abort();
+        }
+        if had_steps {
+            self.inner.executor.stop_hardware().await;
+        }
+    }
+
+    /// Job ids with a step running now.
+    pub async fn running_jobs(&self) -> Vec<i64> {
+        let mut ids: Vec<i64> = self.inner.apply.lock().await.keys().copied().collect();
+        ids.sort_unstable();
+        ids
+    }
+
+    async fn apply_locked(
+        &self,
+        running: &mut HashMap<i64, Running>,
+        job_id: i64,
+        event: Event,
+        who: &str,
+        why: &str,
+    ) -> Result<TransitionRecord, RunnerError> {
+        let mut queue = vec![(event, who.to_owned(), why.to_owned())];
+        let mut first = None;
+        while let Some((event, who, why)) = queue.pop() {
+            let job = self
+                .inner
+                .store
+                .job(job_id)
+                .await?
+                .ok_or(RunnerError::NoSuchJob(job_id))?;
+            let (to, actions) = step(job.state, &event)?;
+            let (parameters, artifacts) = event_details(&event);
+            let transition = self
+                .inner
+                .store
+                .record_transition(
+                    job_id,
+                    job.state,
+                    to,
+                    &NewTransition {
+                        event: event.name(),
+                        who: &who,
+                        why: &why,
+                        parameters,
+                        artifacts,
+                    },
+                )
+                .await?;
+            tracing::info!(job_id, from = %job.state, %to, event = event.name(), %who, "transition");
+            for action in actions {
+                match action {
+                    Action::AnnounceEvent => self.announce(CellEvent::JobTransition {
+                        job_id,
+                        transition: transition.clone(),
+                    }),
+                    Action::StopHardware => self.inner.executor.stop_hardware().await,
+                    Action::CancelStep => {
+                        if let Some(r) = running.remove(&job_id) {
+                            r.task.abort();
+                        }
+                    }
+                    Action::RunStep(s) => self.spawn_step(running, &job, s).await?,
+                    Action::Advance => {
+                        queue.push((Event::Start, RUNNER.to_owned(), format!("{to}; continuing")))
+                    }
+                }
+            }
+            first.get_or_insert(transition);
+        }
+        first.ok_or(RunnerError::NoSuchJob(job_id))
+    }
+
+    async fn spawn_step(
+        &self,
+        running: &mut HashMap<i64, Running>,
+        job: &JobRecord,
+        s: Step,
+    ) -> Result<(), RunnerError> {
+        let attempt = self.inner.next_attempt.fetch_add(1, Ordering::SeqCst);
+        let ctx = StepContext {
+            job_id: job.id,
+            step: s,
+            parameters: job.parameters.clone(),
+            inputs: self.inner.store.artifacts(job.id).await?,
+            artifacts: self.inner.artifacts.clone(),
+            events: self.inner.events.clone(),
+        };
+        let future = self.inner.executor.run(ctx);
+        let runner = self.clone();
+        let job_id = job.id;
+        let span = tracing::info_span!("step", job_id, step = %s, attempt);
+        let task = tokio::spawn(tracing::Instrument::instrument(
+            async move {
+                let result = future.await;
+                runner.finish_step(job_id, s, attempt, result).await;
+            },
+            span,
+        ));
+        if let Some(old) = running.insert(
+            job_id,
+            Running {
+                attempt,
+                task: task.abort_handle(),
+            },
+        ) {
+            old.task.abort();
+        }
+        Ok(())
+    }
+
+    /// Boxed: it ends in `apply_locked`, which may spawn the next step.
+    fn finish_step(
+        &self,
+        job_id: i64,
+        s: Step,
+        attempt: u64,
+        result: Result<StepOutput, StepError>,
+    ) -> BoxFuture<'static, ()> {
+        let runner = self.clone();
+        Box::pin(async move { runner.finish_step_inner(job_id, s, attempt, result).await })
+    }
+
+    async fn finish_step_inner(
+        &self,
+        job_id: i64,
+        s: Step,
+        attempt: u64,
+        result: Result<StepOutput, StepError>,
+    ) {
+        let event = match result {
+            Ok(output) => {
+                let mut refs = Vec::new();
+                let mut failure = None;
+                for a in output.artifacts {
+                    match self
+                        .inner
+                        .artifacts
+                        .put_async(a.kind, a.name, a.bytes)
+                        .await
+                    {
+                        Ok(r) => refs.push(r),
+                        Err(e) => {
+                            failure = Some(format!(
+                                "step {s} succeeded but its output could not be stored: {e}"
+                            ));
+                            break;
+                        }
+                    }
+                }
+                match failure {
+                    Some(reason) => Event::StepFailed { reason },
+                    None => Event::StepSucceeded { artifacts: refs },
+                }
+            }
+            Err(e) => Event::StepFailed { reason: e.0 },
+        };
+        let mut running = self.inner.apply.lock().await;
+        if running.get(&job_id).map(|r| r.attempt) != Some(attempt) {
+            tracing::info!(job_id, %s, attempt, "dropping the result of a cancelled step");
+            return;
+        }
+        running.remove(&job_id);
+        let why = match &event {
+            Event::StepFailed { reason } => reason.clone(),
+            _ => format!("step {s} succeeded"),
+        };
+        if let Err(e) = self
+            .apply_locked(&mut running, job_id, event, RUNNER, &why)
+            .await
+        {
+            tracing::error!(job_id, %s, "cannot record the step's result: {e}");
+        }
+    }
+}
+
+fn event_details(event: &Event) -> (serde_json::Value, &[crate::jobs::state::ArtifactRef]) {
+    match event {
+        Event::StepSucceeded { artifacts } => (serde_json::json!({}), artifacts.as_slice()),
+        Event::StepFailed { reason } => (serde_json::json!({ "reason": reason }), &[]),
+        Event::Approve { by } => (serde_json::json!({ "approved_by": by }), &[]),
+        _ => (serde_json::json!({}), &[]),
+    }
+}
