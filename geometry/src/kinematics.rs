@@ -51,6 +51,22 @@ pub fn rotation_about_line(point: &Point3, direction: &Vector3, angle_deg: f64) 
 }
 
 impl TableKinematics {
+    /// From the calibration as stored (config.toml `[table]`, plan.json):
+    /// axis points in mm and axis directions (normalised here).
+    pub fn from_axes(
+        t_alpha: [f64; 3],
+        yaw_axis: [f64; 3],
+        t_beta: [f64; 3],
+        pitch_axis: [f64; 3],
+    ) -> TableKinematics {
+        TableKinematics {
+            yaw_axis_point: Point3::from(t_alpha),
+            yaw_axis_direction: Vector3::from(yaw_axis).normalize(),
+            pitch_axis_point: Point3::from(t_beta),
+            pitch_axis_direction: Vector3::from(pitch_axis).normalize(),
+        }
+    }
+
     /// The rigid motion of the table from home to yaw `a_deg`, pitch `b_deg`.
     pub fn posed_from_home(&self, a_deg: f64, b_deg: f64) -> Isometry3 {
         let yaw = rotation_about_line(&self.yaw_axis_point, &self.yaw_axis_direction, a_deg);

@@ -12,6 +12,65 @@ use serde::Deserialize;
 pub struct Settings {
     /// File readers and writers.
     pub io: IoSettings,
+    /// The daemon's listener, data directory and upload limit.
+    pub server: ServerSettings,
+    /// Where jobs, transitions, users and tokens are stored.
+    pub database: DatabaseSettings,
+    /// Scan-to-damage steps (see `scan_settings.rs`).
+    pub table: crate::scan_settings::TableSettings,
+    pub merge: crate::scan_settings::MergeSettings,
+    pub clean: crate::scan_settings::CleanSettings,
+    pub sampling: crate::scan_settings::SamplingSettings,
+    pub align: crate::scan_settings::AlignSettings,
+    pub damage: crate::scan_settings::DamageSettings,
+}
+
+impl Settings {
+    /// The geometry configuration of the scan-to-damage sequence.
+    pub fn repair_config(&self) -> mend_geometry::pipeline::RepairConfig {
+        crate::scan_settings::repair_config(
+            &self.table,
+            &self.clean,
+            &self.sampling,
+            &self.align,
+            &self.damage,
+        )
+    }
+}
+
+/// `[server]`: the daemon (`mendcell serve`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerSettings {
+    /// Address and port to listen on (`--bind` overrides it).
+    pub bind: String,
+    /// Directory for the SQLite database and the artifacts (`--data-dir` overrides it).
+    pub data_dir: PathBuf,
+    /// Largest accepted upload (nominal STL plus parameters), in MiB.
+    pub max_upload_mb: u64,
+    /// Origins allowed to call the API from a browser on another origin.
+    /// Empty: CORS off (the dashboard is served from the daemon itself).
+    pub cors_origins: Vec<String>,
+}
+
+impl Default for ServerSettings {
+    fn default() -> Self {
+        ServerSettings {
+            bind: "127.0.0.1:8080".to_owned(),
+            data_dir: PathBuf::from("data"),
+            max_upload_mb: 64,
+            cors_origins: Vec::new(),
+        }
+    }
+}
+
+/// `[database]`: storage.
+#[derive(Debug, Clone, PartialEq, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct DatabaseSettings {
+    /// Empty: SQLite in `<data_dir>/mendcell.db`. Otherwise a PostgreSQL URL,
+    /// e.g. `postgres://mendcell@127.0.0.1:5432/mendcell`.
+    pub url: String,
 }
 
 /// `[io]`: how files are read.
@@ -91,6 +150,23 @@ impl Settings {
     }
 
     fn validate(&self, path: &Path) -> Result<(), ConfigError> {
+        if !(1..=4096).contains(&self.server.max_upload_mb) {
+            return Err(ConfigError::OutOfRange {
+                path: path.to_owned(),
+                key: "server.max_upload_mb",
+                value: self.server.max_upload_mb.to_string(),
+                expected: "1 to 4096 MiB",
+            });
+        }
+        let url = &self.database.url;
+        if !(url.is_empty() || url.starts_with("postgres://") || url.starts_with("postgresql://")) {
+            return Err(ConfigError::OutOfRange {
+                path: path.to_owned(),
+                key: "database.url",
+                value: url.clone(),
+                expected: "empty (SQLite in the data directory) or a postgres:// URL",
+            });
+        }
         let tol = self.io.stl_weld_tolerance_mm;
         if !(tol.is_finite() && (0.0..=0.1).contains(&tol)) {
             return Err(ConfigError::OutOfRange {

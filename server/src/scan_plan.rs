@@ -14,7 +14,7 @@
 use std::path::{Path, PathBuf};
 
 use mend_geometry::kinematics::TableKinematics;
-use mend_geometry::math::{Isometry3, Matrix4, Point3, Vector3};
+use mend_geometry::math::{Isometry3, Matrix4, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// One raw view.
@@ -206,12 +206,7 @@ impl ScanPlan {
     }
 
     pub fn table(&self) -> TableKinematics {
-        TableKinematics {
-            yaw_axis_point: Point3::from(self.t_alpha),
-            yaw_axis_direction: Vector3::from(self.yaw_axis).normalize(),
-            pitch_axis_point: Point3::from(self.t_beta),
-            pitch_axis_direction: Vector3::from(self.pitch_axis).normalize(),
-        }
+        TableKinematics::from_axes(self.t_alpha, self.yaw_axis, self.t_beta, self.pitch_axis)
     }
 
     /// Where view `view`'s file is, for a plan read from `plan_path`.

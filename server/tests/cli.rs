@@ -114,15 +114,14 @@ fn help_explains_every_subcommand() {
 
 #[test]
 fn unbuilt_subcommands_say_so_and_fail() {
-    for sub in ["serve", "repair", "merge", "sim"] {
-        let out = mendcell().arg(sub).output().unwrap();
-        assert_eq!(out.status.code(), Some(2), "{sub}");
-        let stderr = String::from_utf8(out.stderr).unwrap();
-        assert!(
-            stderr.contains("not available in this build yet"),
-            "{sub}: {stderr}"
-        );
-    }
+    // `serve` (issue #6), `repair` and `merge` (issue #3) are built; `sim` is not.
+    let out = mendcell().arg("sim").output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8(out.stderr).unwrap();
+    assert!(
+        stderr.contains("not available in this build yet"),
+        "{stderr}"
+    );
 }
 
 #[test]
@@ -161,5 +160,106 @@ fn a_bad_config_file_is_a_clear_error() {
     assert!(
         stderr.contains("bad.toml: io.stl_weld_tolerance_mm = -1 is out of range"),
         "{stderr}"
+    );
+}
+
+#[test]
+fn repair_and_merge_name_what_is_missing() {
+    let out = mendcell().arg("repair").output().unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let stderr = String::from_utf8(out.stderr).unwrap();
+    assert!(
+        stderr.contains("repair needs --nominal PART.stl, --out DIR"),
+        "{stderr}"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let out = mendcell()
+        .args(["merge", "--plan"])
+        .arg(dir.path().join("missing.json"))
+        .arg("--out")
+        .arg(dir.path().join("m.ply"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let stderr = String::from_utf8(out.stderr).unwrap();
+    assert!(
+        stderr.contains("cannot read scan plan") && stderr.contains("missing.json"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn synth_then_repair_writes_the_outputs_and_finds_the_damage() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = dir.path().join("case");
+    let status = mendcell()
+        .args([
+            "synth", "--part", "die", "--damage", "cavity", "--seed", "5", "--out",
+        ])
+        .arg(&case)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let merged = dir.path().join("merged.ply");
+    let out = mendcell()
+        .args(["merge", "--plan"])
+        .arg(case.join("plan.json"))
+        .arg("--out")
+        .arg(&merged)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let result = dir.path().join("result");
+    let out = mendcell()
+        .args(["repair", "--nominal"])
+        .arg(case.join("nominal.stl"))
+        .arg("--scan")
+        .arg(&merged)
+        .arg("--out")
+        .arg(&result)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for f in ["scan_clean.ply", "damage.ply", "report.json"] {
+        assert!(result.join(f).is_file(), "{f}");
+    }
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(result.join("report.json")).unwrap()).unwrap();
+    let truth: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(case.join("truth.json")).unwrap()).unwrap();
+    // The translation matches the truth (4x4 row-major, within 0.05 mm; the
+    // die's origin is on its symmetry axis, so translation is unambiguous).
+    for r in 0..3 {
+        let est = report["machine_from_nominal"][r][3].as_f64().unwrap();
+        let tru = truth["machine_from_nominal"][r][3].as_f64().unwrap();
+        assert!((est - tru).abs() < 0.05, "row {r}: {est} vs {tru}");
+    }
+    assert!(report["alignment"]["rms_mm"].as_f64().unwrap() < 0.3);
+    assert!(report["alignment"]["inlier_fraction"].as_f64().unwrap() > 0.95);
+    let regions = report["damage"]["regions"].as_array().unwrap();
+    assert_eq!(regions.len(), 1, "{report}");
+    let volume = regions[0]["volume_mm3"].as_f64().unwrap();
+    let missing = truth["missing_volume_mm3"].as_f64().unwrap();
+    assert!(
+        volume > 0.3 * missing && volume < 1.5 * missing,
+        "estimated {volume} vs true {missing} mm^3"
+    );
+    for key in ["clean", "sample", "align", "extract", "total"] {
+        assert!(report["timings_ms"][key].as_f64().is_some(), "timing {key}");
+    }
+    // damage.ply carries the region id of every point.
+    let damage = mend_geometry::io::read_ply_file(&result.join("damage.ply")).unwrap();
+    let vertex = damage.header.element("vertex").unwrap();
+    assert!(
+        vertex.properties.iter().any(|p| p.name == "region"),
+        "{vertex:?}"
+    );
+    assert_eq!(
+        damage.cloud.len() as u64,
+        report["damage"]["points"].as_u64().unwrap()
     );
 }

@@ -1,7 +1,11 @@
 //! The `mendcell` command line.
 
 pub mod demo;
+pub mod gcode;
 pub mod inspect;
+pub mod repair;
+pub mod serve;
+pub mod synth;
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -41,8 +45,10 @@ pub enum Command {
         #[arg(required = true, value_name = "FILE")]
         files: Vec<PathBuf>,
     },
-    /// Run the daemon that owns the cell: REST and WebSocket API, dashboard,
-    /// persisted repair jobs. (Not in this build yet: issue #6.)
+    /// Run the daemon that owns the cell: REST and WebSocket API under
+    /// /api/v1, persisted repair jobs. Stops on Ctrl-C or SIGTERM. (The
+    /// geometry and hardware steps arrive with issues #3, #4 and #7; until
+    /// then every step fails with a message that says so.)
     Serve {
         /// Address and port to listen on, e.g. 0.0.0.0:8080.
         #[arg(long, value_name = "ADDR:PORT")]
@@ -62,32 +68,107 @@ pub enum Command {
         #[arg(long, value_name = "DIR")]
         out: Option<PathBuf>,
     },
-    /// Run the repair pipeline offline on a nominal STL and a scan PLY and
-    /// write its outputs to a directory. (Not in this build yet: issue #3.)
+    /// Run the repair pipeline offline on a nominal STL and a scan and write
+    /// its outputs to a directory: scan_clean.ply, damage.ply (with a region
+    /// id per point) and report.json (alignment, damage regions, timings).
+    ///
+    /// Steps so far: clean, sample the nominal, align with no initial guess,
+    /// extract the damage (issue #3); strategy and toolpaths come next.
     Repair {
         /// Nominal CAD model (STL, mm).
         #[arg(long, value_name = "PART.stl")]
         nominal: Option<PathBuf>,
         /// Merged scan in the machine frame (PLY, mm).
-        #[arg(long, value_name = "SCAN.ply")]
+        #[arg(long, value_name = "SCAN.ply", conflicts_with = "plan")]
         scan: Option<PathBuf>,
+        /// Or raw views: a scan plan (merged first, as `mendcell merge` does).
+        #[arg(long, value_name = "plan.json")]
+        plan: Option<PathBuf>,
         /// Output directory.
         #[arg(long, value_name = "DIR")]
         out: Option<PathBuf>,
     },
     /// Merge raw scanner views taken at several table angles into one cloud
-    /// in the machine frame. (Not in this build yet: issue #3.)
+    /// in the machine frame F0 (table at home) with the plan's calibration.
+    ///
+    /// plan.json: {"machine_from_scanner": 4x4 row-major, "t_alpha": [x,y,z],
+    /// "t_beta": [x,y,z], "views": [{"file", "alpha_deg", "beta_deg"}]}, view
+    /// files relative to the plan.
     Merge {
         /// Scan plan (JSON: view files, table angles, calibration).
-        #[arg(long, value_name = "plan.json")]
-        plan: Option<PathBuf>,
+        #[arg(long, value_name = "plan.json", required = true)]
+        plan: PathBuf,
         /// Merged cloud to write (PLY).
-        #[arg(long, value_name = "merged.ply")]
-        out: Option<PathBuf>,
+        #[arg(long, value_name = "merged.ply", required = true)]
+        out: PathBuf,
+        /// Refine the views against each other (multi-view ICP) to absorb
+        /// calibration drift.
+        #[arg(long)]
+        refine: bool,
     },
+    /// API tokens for MES systems and scripts.
+    Token {
+        #[command(subcommand)]
+        command: TokenCommand,
+    },
+    /// Users who log in on the dashboard.
+    User {
+        #[command(subcommand)]
+        command: UserCommand,
+    },
+    /// Check G-code programs with the cell's interpreter (`gcode check FILE…`).
+    Gcode {
+        #[command(subcommand)]
+        command: gcode::GcodeCommand,
+    },
+    /// Write a synthetic scan case for testing the pipeline: nominal.stl (Fn),
+    /// simulated views/view_NN.ply (scanner frame), plan.json and truth.json
+    /// (the part's pose, the damage and its missing volume).
+    Synth(synth::SynthArgs),
     /// Start the simulated cell (motion controller, PTA bridge, scanner) as
     /// one process the daemon can connect to. (Not in this build yet: issue #7.)
     Sim,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum TokenCommand {
+    /// Create a token and print it once (only its sha256 is stored).
+    Create {
+        /// viewer, operator or admin.
+        #[arg(long, value_name = "ROLE")]
+        role: String,
+        /// Who or what uses it, e.g. mes-line-3.
+        #[arg(long, value_name = "NAME")]
+        name: String,
+        /// Directory with the database (default: server.data_dir).
+        #[arg(long, value_name = "DIR")]
+        data_dir: Option<PathBuf>,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum UserCommand {
+    /// Add a user; reads the password (8 or more characters) from the first line of stdin.
+    Add {
+        /// viewer, operator or admin.
+        #[arg(long, value_name = "ROLE")]
+        role: String,
+        #[arg(long, value_name = "NAME")]
+        name: String,
+        /// Directory with the database (default: server.data_dir).
+        #[arg(long, value_name = "DIR")]
+        data_dir: Option<PathBuf>,
+    },
+}
+
+fn report(what: &str, result: anyhow::Result<()>) -> ExitCode {
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("mendcell {what}: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
 }
 
 /// Writes a line to stdout; a closed pipe (`mendcell inspect … | head`) ends
@@ -131,9 +212,49 @@ pub fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         },
-        Command::Serve { .. } => not_built("serve", 6),
-        Command::Repair { .. } => not_built("repair", 3),
-        Command::Merge { .. } => not_built("merge", 3),
+        Command::Serve { bind, data_dir } => {
+            report("serve", serve::serve(settings, bind, data_dir, &mut out))
+        }
+        Command::Token { command } => {
+            let TokenCommand::Create {
+                role,
+                name,
+                data_dir,
+            } = command;
+            let result = serve::token_create(settings, &role, &name, data_dir, &mut out);
+            report("token create", result)
+        }
+        Command::User { command } => {
+            let UserCommand::Add {
+                role,
+                name,
+                data_dir,
+            } = command;
+            let mut stdin = std::io::stdin().lock();
+            report(
+                "user add",
+                serve::user_add(settings, &role, &name, data_dir, &mut stdin),
+            )
+        }
+        Command::Repair {
+            nominal,
+            scan,
+            plan,
+            out: dir,
+        } => report(
+            "repair",
+            repair::repair_from_args(nominal, scan, plan, dir, &settings, &mut out),
+        ),
+        Command::Merge {
+            plan,
+            out: path,
+            refine,
+        } => report(
+            "merge",
+            repair::run_merge(&plan, &path, refine, &settings, &mut out),
+        ),
         Command::Sim => not_built("sim", 7),
+        Command::Synth(args) => report("synth", synth::run(&args, &mut out)),
+        Command::Gcode { command } => gcode::run(&command, &mut out),
     }
 }

@@ -1,0 +1,281 @@
+//! `mendcell merge` and `mendcell repair`: the scan-to-damage sequence
+//! offline, with the same configuration and outputs as the daemon's steps.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use mend_geometry::io::{self, PlyWriteOptions};
+use mend_geometry::math::Isometry3;
+use mend_geometry::pipeline::{scan_to_damage, ScanToDamage, Stage};
+use mend_geometry::registration::merge::{merge_views, Merged, View};
+use serde_json::json;
+
+use crate::config::Settings;
+use crate::scan_plan::{rows_from_isometry, ScanPlan};
+
+/// Reads every view of a plan and merges them into F0.
+pub fn merge_plan(plan_path: &Path, settings: &Settings, refine: bool) -> anyhow::Result<Merged> {
+    let plan = ScanPlan::load(plan_path)?;
+    let machine_from_scanner = plan.machine_from_scanner().map_err(|e| {
+        anyhow::anyhow!(
+            "scan plan {}: machine_from_scanner: {e}",
+            plan_path.display()
+        )
+    })?;
+    let mut views = Vec::with_capacity(plan.views.len());
+    for v in &plan.views {
+        let path = plan.view_path(plan_path, v);
+        let cloud = io::read_point_cloud_file(&path)?;
+        views.push(View {
+            alpha_deg: v.alpha_deg,
+            beta_deg: v.beta_deg,
+            cloud_in_scanner: cloud,
+        });
+    }
+    let mut config = settings.merge.config();
+    config.refine |= refine;
+    Ok(merge_views(
+        &views,
+        &plan.table(),
+        &machine_from_scanner,
+        &config,
+    ))
+}
+
+/// `mendcell merge --plan plan.json --out merged.ply [--refine]`.
+pub fn run_merge(
+    plan: &Path,
+    out_path: &Path,
+    refine: bool,
+    settings: &Settings,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
+    let start = Instant::now();
+    let merged = merge_plan(plan, settings, refine)?;
+    let options = PlyWriteOptions {
+        comments: vec![format!(
+            "mendcell merge of {}: machine frame F0, table at home, mm",
+            plan.display()
+        )],
+        ..PlyWriteOptions::default()
+    };
+    io::write_ply_file(out_path, &merged.cloud, &[], &options)?;
+    super::out_line(
+        out,
+        &format!(
+            "{}: {} points from {} views in {:.2} s",
+            out_path.display(),
+            merged.cloud.len(),
+            merged.view_ranges.len(),
+            start.elapsed().as_secs_f64()
+        ),
+    );
+    for (i, (mm, deg)) in merged.corrections.iter().enumerate() {
+        if refine || settings.merge.refine {
+            super::out_line(
+                out,
+                &format!("  view {i}: refinement moved it {mm:.3} mm / {deg:.4} deg"),
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Where the raw scan comes from.
+pub enum ScanSource<'a> {
+    Merged(&'a Path),
+    Plan(&'a Path),
+}
+
+/// `mendcell repair --nominal PART.stl --scan SCAN.ply --out DIR`.
+pub fn run_repair(
+    nominal_path: &Path,
+    scan: ScanSource,
+    dir: &Path,
+    settings: &Settings,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
+    let total = Instant::now();
+    let mut timings: BTreeMap<&'static str, f64> = BTreeMap::new();
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("cannot create output directory {}", dir.display()))?;
+
+    let t = Instant::now();
+    let nominal = io::read_stl_file(nominal_path, settings.io.stl_weld_tolerance_mm)?;
+    let topology = nominal.mesh.topology();
+    if !topology.is_watertight() {
+        bail!(
+            "{}: the nominal is not a closed, consistently oriented mesh ({} boundary, {} non-manifold, {} misoriented edges); \
+             repair it in CAD or raise io.stl_weld_tolerance_mm if it only has slits",
+            nominal_path.display(),
+            topology.boundary_edges,
+            topology.non_manifold_edges,
+            topology.misoriented_edges
+        );
+    }
+    let raw = match scan {
+        ScanSource::Merged(path) => io::read_point_cloud_file(path)?,
+        ScanSource::Plan(plan) => {
+            let t = Instant::now();
+            let merged = merge_plan(plan, settings, false)?;
+            timings.insert("merge", t.elapsed().as_secs_f64() * 1e3);
+            merged.cloud
+        }
+    };
+    timings.insert(
+        "read",
+        t.elapsed().as_secs_f64() * 1e3 - timings.get("merge").copied().unwrap_or(0.0),
+    );
+
+    let config = settings.repair_config();
+    let mut current: Option<(Stage, Instant)> = None;
+    let mut stage_times: Vec<(&'static str, f64)> = Vec::new();
+    let mut on_stage = |stage: Stage| {
+        if let Some((previous, since)) = current.replace((stage, Instant::now())) {
+            stage_times.push((previous.name(), since.elapsed().as_secs_f64() * 1e3));
+        }
+    };
+    let result = scan_to_damage(&nominal.mesh, &raw, &config, &mut on_stage);
+    if let Some((previous, since)) = current.take() {
+        stage_times.push((previous.name(), since.elapsed().as_secs_f64() * 1e3));
+    }
+    let result = result?;
+    timings.extend(stage_times);
+
+    let t = Instant::now();
+    write_outputs(dir, &result)?;
+    timings.insert("write", t.elapsed().as_secs_f64() * 1e3);
+    timings.insert("total", total.elapsed().as_secs_f64() * 1e3);
+    let report = report_json(&result, &timings);
+    let report_path = dir.join("report.json");
+    std::fs::write(&report_path, serde_json::to_vec_pretty(&report)?)
+        .with_context(|| format!("cannot write {}", report_path.display()))?;
+
+    let a = &result.alignment;
+    super::out_line(
+        out,
+        &format!(
+            "aligned: RMS {:.3} mm, {:.1}% inliers, {} iterations; {} damage regions, {} damaged points; {:.2} s",
+            a.rms_mm,
+            a.inlier_fraction * 100.0,
+            a.iterations,
+            result.damage.regions.len(),
+            result.damage.damaged_count(),
+            total.elapsed().as_secs_f64()
+        ),
+    );
+    super::out_line(out, &format!("wrote {}", report_path.display()));
+    Ok(())
+}
+
+fn write_outputs(dir: &Path, result: &ScanToDamage) -> anyhow::Result<()> {
+    let clean_options = PlyWriteOptions {
+        comments: vec!["mendcell repair: cleaned scan, machine frame F0, mm".into()],
+        ..PlyWriteOptions::default()
+    };
+    io::write_ply_file(
+        &dir.join("scan_clean.ply"),
+        &result.clean_scan,
+        &[],
+        &clean_options,
+    )?;
+    let damaged: Vec<usize> = (0..result.clean_scan.len())
+        .filter(|&i| result.damage.region_of[i].is_some())
+        .collect();
+    let cloud = result.clean_scan.select(&damaged);
+    let region: Vec<i32> = damaged
+        .iter()
+        .map(|&i| result.damage.region_of[i].map_or(-1, |r| r as i32))
+        .collect();
+    let depth: Vec<i32> = damaged
+        .iter()
+        .map(|&i| {
+            (-result.damage.signed_distance_mm[i] * 1000.0)
+                .round()
+                .clamp(i32::MIN as f64, i32::MAX as f64) as i32
+        })
+        .collect();
+    let damage_options = PlyWriteOptions {
+        comments: vec!["mendcell repair: damaged points, F0, mm; region = damage region id; depth_um = depth below nominal in micrometres".into()],
+        extra_int_properties: vec![("region".into(), region), ("depth_um".into(), depth)],
+        ..PlyWriteOptions::default()
+    };
+    io::write_ply_file(&dir.join("damage.ply"), &cloud, &[], &damage_options)?;
+    Ok(())
+}
+
+fn rows(iso: &Isometry3) -> serde_json::Value {
+    json!(rows_from_isometry(iso))
+}
+
+/// report.json; keys are stable (later steps add to them).
+pub fn report_json(
+    result: &ScanToDamage,
+    timings: &BTreeMap<&'static str, f64>,
+) -> serde_json::Value {
+    let a = &result.alignment;
+    let regions: Vec<serde_json::Value> = result
+        .damage
+        .regions
+        .iter()
+        .map(|r| {
+            json!({
+                "id": r.id,
+                "points": r.scan_points.len(),
+                "gap_fill_points": r.nominal_points.len(),
+                "volume_mm3": r.volume_mm3,
+                "area_mm2": r.area_mm2,
+                "max_depth_mm": r.max_depth_mm,
+                "bbox_mm": [[r.bbox.min.x, r.bbox.min.y, r.bbox.min.z], [r.bbox.max.x, r.bbox.max.y, r.bbox.max.z]],
+                "mean_nominal_normal": [r.mean_nominal_normal.x, r.mean_nominal_normal.y, r.mean_nominal_normal.z],
+            })
+        })
+        .collect();
+    let c = &result.clean_stats;
+    json!({
+        "machine_from_nominal": rows(&a.machine_from_nominal),
+        "alignment": {
+            "rms_mm": a.rms_mm,
+            "inlier_fraction": a.inlier_fraction,
+            "iterations": a.iterations,
+            "converged": a.converged,
+            "hypotheses": result.first_alignment.hypotheses,
+            "first_pass_rms_mm": result.first_alignment.rms_mm,
+        },
+        "clean": {
+            "input_points": c.input, "after_crop": c.after_crop, "after_colour": c.after_colour,
+            "after_outliers": c.after_outliers, "points": c.kept, "spacing_mm": result.scan_spacing_mm,
+        },
+        "nominal_samples": result.nominal_samples.len(),
+        "damage": {
+            "points": result.damage.damaged_count(),
+            "scan_density_per_mm2": result.damage.scan_density_per_mm2,
+            "damage_density_per_mm2": result.damage.damage_density_per_mm2,
+            "regions": regions,
+        },
+        "timings_ms": timings,
+    })
+}
+
+/// Arguments of `repair` after clap: exactly one scan source.
+pub fn repair_from_args(
+    nominal: Option<PathBuf>,
+    scan: Option<PathBuf>,
+    plan: Option<PathBuf>,
+    dir: Option<PathBuf>,
+    settings: &Settings,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
+    let (Some(nominal), Some(dir)) = (nominal, dir) else {
+        bail!("repair needs --nominal PART.stl, --out DIR and either --scan SCAN.ply or --plan plan.json");
+    };
+    let source = match (&scan, &plan) {
+        (Some(s), None) => ScanSource::Merged(s),
+        (None, Some(p)) => ScanSource::Plan(p),
+        _ => bail!("give exactly one of --scan SCAN.ply (a merged scan in F0) or --plan plan.json (raw views)"),
+    };
+    run_repair(&nominal, source, &dir, settings, out)
+}
