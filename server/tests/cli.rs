@@ -136,6 +136,8 @@ fn demo_writes_and_reads_back_a_part() {
     assert!(out.status.success(), "{out:?}");
     let stdout = String::from_utf8(out.stdout).unwrap();
     assert!(stdout.contains("watertight, volume 24000 mm^3"), "{stdout}");
+    assert!(stdout.contains("aligned with no initial guess"), "{stdout}");
+    assert!(stdout.contains("damage region 0:"), "{stdout}");
     assert!(dir.path().join("block_40x30x20.stl").is_file());
 }
 

@@ -6,6 +6,9 @@ use std::path::Path;
 use anyhow::Context;
 use mend_geometry::io::{self, PlyWriteOptions, StlFormat};
 use mend_geometry::math::{Point3, Vector3};
+use mend_geometry::pipeline::scan_to_damage;
+use mend_geometry::registration::merge::{merge_views, View};
+use mend_geometry::synth;
 use mend_geometry::{PointCloud, TriMesh};
 
 use crate::config::Settings;
@@ -85,9 +88,7 @@ pub fn run(dir: Option<&Path>, settings: &Settings, out: &mut dyn Write) -> anyh
     )?;
 
     let mut say = |line: &str| super::out_line(out, line);
-    say("mendcell demo: this build has the foundation (issue #2):");
-    say("  strict PLY/STL readers and writers, vertex welding, watertightness and volume,");
-    say("  typed configuration (config.toml), and `mendcell inspect`.");
+    say("mendcell demo: strict file formats, then scan to damage on a simulated cell.");
     say(&format!(
         "Wrote a generated part and a simulated top-face scan to {}:",
         dir.display()
@@ -97,9 +98,72 @@ pub fn run(dir: Option<&Path>, settings: &Settings, out: &mut dyn Write) -> anyh
             .with_context(|| format!("reading back {}", path.display()))?;
         say(&format!("  {line}"));
     }
-    say("Coming next: scan merge, alignment and damage extraction (#3), repair strategy (#4),");
-    say("toolpaths and verification (#5), the daemon (#6), hardware and simulated cell (#7),");
-    say("the dashboard (#8) and plant integration (#9).");
+
+    // A worn die on the table, six simulated scanner views, merged, aligned
+    // with no initial guess and its damage extracted.
+    let case = synth::standard_case(
+        synth::PartKind::Die,
+        synth::DamageCase::One(synth::DamageKind::Cavity),
+    )?;
+    let truth_volume = case.missing_volume_mm3(0.2)?;
+    let scene = synth::default_scene(case);
+    let started = std::time::Instant::now();
+    let sims = synth::simulate_views(
+        &scene,
+        &synth::ScannerModel::default(),
+        &synth::default_scan_plan(),
+        7,
+    )?;
+    let views: Vec<View> = sims
+        .into_iter()
+        .map(|s| View {
+            alpha_deg: s.alpha_deg,
+            beta_deg: s.beta_deg,
+            cloud_in_scanner: s.cloud_in_scanner,
+        })
+        .collect();
+    let raw_points: usize = views.iter().map(|v| v.cloud_in_scanner.len()).sum();
+    let merged = merge_views(
+        &views,
+        &scene.table,
+        &scene.machine_from_scanner,
+        &settings.merge.config(),
+    );
+    let result = scan_to_damage(
+        scene.part.nominal(),
+        &merged.cloud,
+        &settings.repair_config(),
+        &mut |_| {},
+    )?;
+    let est = result.alignment.machine_from_nominal;
+    let offset = (est.translation.vector - scene.machine_from_nominal.translation.vector).norm();
+    say(&format!(
+        "Scanned a 40 mm die with a cavity: {} views, {raw_points} raw points, {} after cleaning.",
+        views.len(),
+        result.clean_scan.len()
+    ));
+    say(&format!(
+        "  aligned with no initial guess: RMS {:.3} mm, {:.1}% inliers, origin {:.4} mm from the true placement",
+        result.alignment.rms_mm,
+        result.alignment.inlier_fraction * 100.0,
+        offset
+    ));
+    for r in &result.damage.regions {
+        say(&format!(
+            "  damage region {}: {} points, {:.2} mm deep, about {:.0} mm^3 missing (truth {:.0} mm^3)",
+            r.id,
+            r.scan_points.len(),
+            r.max_depth_mm,
+            r.volume_mm3,
+            truth_volume
+        ));
+    }
+    say(&format!(
+        "  in {:.1} s. Offline: `mendcell synth`, `mendcell merge`, `mendcell repair`.",
+        started.elapsed().as_secs_f64()
+    ));
+    say("Not in this build yet: repair strategy (#4), toolpaths (#5), hardware and the simulated");
+    say("cell behind the daemon (#7), the dashboard (#8), plant integration (#9).");
     Ok(())
 }
 

@@ -59,10 +59,12 @@ pub enum Command {
     },
     /// Show what this build can do on a bundled part, without hardware.
     ///
-    /// Today: writes a generated test part as STL and PLY, reads both back
-    /// through the strict readers and prints their summaries. The full demo
-    /// (daemon and simulated cell running one repair end to end) arrives with
-    /// the daemon and hardware simulator (issues #6, #7).
+    /// Today: writes a generated test part as STL and PLY and reads both back
+    /// through the strict readers; then simulates six scanner views of a
+    /// worn die on the table, merges them, aligns the nominal with no initial
+    /// guess and extracts the damage, printing what it found against the
+    /// truth. The full demo (daemon and simulated cell running one repair end
+    /// to end) arrives with the hardware simulator (issue #7).
     Demo {
         /// Where to write the demo files (default: a new temporary directory).
         #[arg(long, value_name = "DIR")]
