@@ -155,6 +155,28 @@ fn hypotheses(scan: &[Point3], nominal: &PointCloud, yaw_steps: usize) -> Vec<Is
     out
 }
 
+/// The fewest scan points an alignment is attempted with.
+const MIN_POINTS: usize = 100;
+
+fn enough_points(points: usize) -> Result<(), AlignError> {
+    if points < MIN_POINTS {
+        return Err(AlignError::TooFewPoints {
+            points,
+            needed: MIN_POINTS,
+        });
+    }
+    Ok(())
+}
+
+/// The nominal samples' normals, one per sample, or why they cannot be used.
+fn nominal_normals(nominal: &PointCloud) -> Result<&[Vector3], AlignError> {
+    nominal
+        .normals
+        .as_deref()
+        .filter(|n| n.len() == nominal.len() && !n.is_empty())
+        .ok_or(AlignError::EmptyNominal)
+}
+
 /// Trimmed score of an ICP result: lower is better.
 fn score(result: &IcpResult) -> f64 {
     if result.inlier_fraction <= 0.0 {
@@ -169,20 +191,8 @@ pub fn align(
     nominal: &PointCloud,
     config: &AlignConfig,
 ) -> Result<Alignment, AlignError> {
-    const MIN_POINTS: usize = 100;
-    if scan.len() < MIN_POINTS {
-        return Err(AlignError::TooFewPoints {
-            points: scan.len(),
-            needed: MIN_POINTS,
-        });
-    }
-    let Some(normals) = nominal
-        .normals
-        .as_deref()
-        .filter(|n| n.len() == nominal.len() && !n.is_empty())
-    else {
-        return Err(AlignError::EmptyNominal);
-    };
+    enough_points(scan.len())?;
+    let normals = nominal_normals(nominal)?;
     let index = PointIndex::new(&nominal.points);
     let target = Target {
         points: &nominal.points,
@@ -237,19 +247,8 @@ pub fn refine(
         .filter(|(_, &u)| u)
         .map(|(p, _)| *p)
         .collect();
-    if kept.len() < 100 {
-        return Err(AlignError::TooFewPoints {
-            points: kept.len(),
-            needed: 100,
-        });
-    }
-    let Some(normals) = nominal
-        .normals
-        .as_deref()
-        .filter(|n| n.len() == nominal.len() && !n.is_empty())
-    else {
-        return Err(AlignError::EmptyNominal);
-    };
+    enough_points(kept.len())?;
+    let normals = nominal_normals(nominal)?;
     let index = PointIndex::new(&nominal.points);
     let target = Target {
         points: &nominal.points,
