@@ -27,6 +27,16 @@ pub enum CellEvent {
     },
     /// The e-stop was triggered.
     EStop { by: String },
+    /// The cell's latest device status (topic `cell`), sent at `cell.status_hz`.
+    CellStatus {
+        snapshot: crate::hardware::CellSnapshot,
+    },
+    /// A device fault or a safety action the cell took (topic `cell`).
+    Fault {
+        /// `motion`, `torch`, `scanner` or `cell`.
+        device: String,
+        message: String,
+    },
 }
 
 impl CellEvent {
@@ -37,7 +47,9 @@ impl CellEvent {
             CellEvent::JobTransition { job_id, .. } | CellEvent::StepProgress { job_id, .. } => {
                 Some(*job_id)
             }
-            CellEvent::EStop { .. } => None,
+            CellEvent::EStop { .. } | CellEvent::CellStatus { .. } | CellEvent::Fault { .. } => {
+                None
+            }
         };
         match job {
             Some(id) => topic == "jobs" || topic.strip_prefix("job:") == Some(&id.to_string()),

@@ -1,0 +1,243 @@
+//! The cell's devices (issue #7): motion controller, PTA torch bridge and
+//! scanner shim. Each is a trait with a real driver and a simulator; the
+//! simulator speaks the same wire protocol over a byte transport (pty,
+//! loopback socket or an in-memory duplex), so the protocol code under test is
+//! the code that runs on the shop floor.
+//!
+//! This file holds what every part shares: the status snapshot the daemon
+//! publishes (REST `/api/v1/cell/status`, WebSocket topic `cell`, MTConnect,
+//! metrics, dashboard), the device traits and the hardware error.
+//!
+//! Layout:
+//! - `transport`: the byte transport (`AsyncRead + AsyncWrite`), serial and
+//!   socket openers, ptys for simulators.
+//! - `motion/`: KFLOP and grbl drivers, their simulators, the streamer.
+//! - `torch/`: the PTA bridge driver and its simulator.
+//! - `scanner/`: the scanner shim client and the simulated shim.
+//! - `cell`: owns one of each, enforces the interlocks, publishes [`CellSnapshot`].
+
+use futures_util::future::BoxFuture;
+use serde::{Deserialize, Serialize};
+use tokio::sync::watch;
+
+/// Machine position: X Y Z in mm, A (yaw) and B (pitch) in degrees, machine
+/// coordinates (not work offsets).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct AxesPosition {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub a: f64,
+    pub b: f64,
+}
+
+/// What the motion controller is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum MotionState {
+    /// No link to the controller.
+    #[default]
+    Disconnected,
+    Idle,
+    /// Executing a program or a move.
+    Running,
+    /// Feed hold: motion decelerated to a stop, resumable.
+    Hold,
+    Homing,
+    Jog,
+    /// The controller raised an alarm; see `MotionStatus::alarm`.
+    Alarm,
+}
+
+/// Live motion status, published at ≥ 10 Hz.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct MotionStatus {
+    pub connected: bool,
+    pub state: MotionState,
+    pub position: AxesPosition,
+    /// Commanded feed, mm/min.
+    pub feed_mm_per_min: f64,
+    /// Spindle speed, rpm (0 when off).
+    pub spindle_rpm: f64,
+    /// 1-based line of the program in execution, if any.
+    pub program_line: Option<u64>,
+    /// Controller buffer fill, 0 (empty) to 1 (full).
+    pub buffer_fill: f64,
+    /// The controller's alarm text, when in alarm.
+    pub alarm: Option<String>,
+}
+
+/// Live PTA torch (bridge) status.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct TorchStatus {
+    pub connected: bool,
+    pub pilot: bool,
+    pub arc: bool,
+    pub powder: bool,
+    /// Arc-current set-point, code 0–63, and what it means in amperes.
+    pub current_code: u8,
+    pub current_a: f64,
+    /// Powder-gas flow set-point, code 0–63, and what it means in l/min.
+    pub gas_code: u8,
+    pub gas_l_per_min: f64,
+    /// The bridge's watchdog dropped the relays; `HELLO` re-arms it.
+    pub watchdog_tripped: bool,
+}
+
+/// Scanner shim status.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct ScannerStatus {
+    pub connected: bool,
+    /// Device name the shim reports.
+    pub device: String,
+}
+
+/// Position of the torch slide (clearance unit): up for milling, down for
+/// deposition.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ClearanceUnit {
+    #[default]
+    Up,
+    Down,
+}
+
+/// Everything the cell's devices report, as one snapshot. The daemon keeps
+/// the latest in a `watch` channel and publishes it at `cell.status_hz`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct CellSnapshot {
+    /// `sim` or `hardware`.
+    pub kind: String,
+    pub motion: MotionStatus,
+    pub torch: TorchStatus,
+    pub scanner: ScannerStatus,
+    pub clearance_unit: ClearanceUnit,
+    /// The e-stop is latched; an operator must reset it.
+    pub estop: bool,
+    /// Motion is armed for a deposition program (the arc interlock).
+    pub deposition_armed: bool,
+    /// Name of the program running (e.g. `job-12/mill.nc`), if any.
+    pub program: Option<String>,
+    /// Job whose program is running, if any.
+    pub job_id: Option<i64>,
+    /// Milliseconds since the Unix epoch when the snapshot was taken.
+    pub time_ms: u64,
+}
+
+/// A device fault or refusal, in words for the operator.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum HardwareError {
+    #[error("{device} is not connected: {detail}")]
+    NotConnected {
+        device: &'static str,
+        detail: String,
+    },
+    #[error("{device} did not answer within {timeout_ms} ms")]
+    Timeout {
+        device: &'static str,
+        timeout_ms: u64,
+    },
+    #[error("{device} answered garbage: {detail}")]
+    Protocol {
+        device: &'static str,
+        detail: String,
+    },
+    #[error("{device} reported an error: {detail}")]
+    Device {
+        device: &'static str,
+        detail: String,
+    },
+    #[error("controller alarm: {0}")]
+    Alarm(String),
+    #[error("refused by interlock: {0}")]
+    Interlock(String),
+    #[error("stopped by e-stop")]
+    EStop,
+    #[error("aborted")]
+    Aborted,
+}
+
+/// An M-code the motion layer hands to the daemon, in program order, after
+/// the motion queue has drained (PROTOCOLS.md "Program dialect").
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeviceAction {
+    /// M-code number (100–119 for the cell's own, or the clearance-unit code).
+    pub code: u32,
+    /// Its P word, if any.
+    pub p: Option<f64>,
+    /// 1-based program line.
+    pub line: usize,
+}
+
+/// Carries out device actions for a running program (torch, scanner,
+/// clearance unit). The program waits for each to finish.
+pub trait ActionHandler: Send + Sync {
+    fn act(&self, action: DeviceAction) -> BoxFuture<'_, Result<(), HardwareError>>;
+}
+
+/// How a program run ended.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ProgramReport {
+    pub lines_sent: u64,
+    pub moves: u64,
+    pub elapsed_s: f64,
+}
+
+/// A motion controller (KFLOP or grbl), real or simulated.
+pub trait Motion: Send + Sync {
+    /// Latest status; updated at ≥ 10 Hz while connected.
+    fn status(&self) -> watch::Receiver<MotionStatus>;
+    /// Streams a parsed program with flow control, handing device M-codes
+    /// to `actions` in order. Resolves when the program has finished moving.
+    fn run_program<'a>(
+        &'a self,
+        program: &'a mend_geometry::gcode::Program,
+        actions: &'a dyn ActionHandler,
+    ) -> BoxFuture<'a, Result<ProgramReport, HardwareError>>;
+    /// Decelerates to a stop, resumable.
+    fn feed_hold(&self) -> BoxFuture<'_, Result<(), HardwareError>>;
+    fn resume(&self) -> BoxFuture<'_, Result<(), HardwareError>>;
+    /// Stops motion now and flushes the buffer; a running program fails.
+    fn abort(&self) -> BoxFuture<'_, Result<(), HardwareError>>;
+    fn home(&self) -> BoxFuture<'_, Result<(), HardwareError>>;
+    /// Jogs one axis (`'X'`…`'B'`) by `distance` (mm or deg) at `feed` mm/min.
+    fn jog(&self, axis: char, distance: f64, feed: f64)
+        -> BoxFuture<'_, Result<(), HardwareError>>;
+}
+
+/// The PTA torch bridge, real or simulated.
+pub trait Torch: Send + Sync {
+    fn status(&self) -> watch::Receiver<TorchStatus>;
+    /// Re-arms after BOOT / WATCHDOG (`HELLO`).
+    fn hello(&self) -> BoxFuture<'_, Result<String, HardwareError>>;
+    fn set_current(&self, code: u8) -> BoxFuture<'_, Result<(), HardwareError>>;
+    fn set_gas(&self, code: u8) -> BoxFuture<'_, Result<(), HardwareError>>;
+    fn pilot(&self, on: bool) -> BoxFuture<'_, Result<(), HardwareError>>;
+    fn arc(&self, on: bool) -> BoxFuture<'_, Result<(), HardwareError>>;
+    fn powder(&self, on: bool) -> BoxFuture<'_, Result<(), HardwareError>>;
+    /// Arc, pilot and powder off, set-points 0, in that order. Never fails
+    /// silently: an error means the bridge could not confirm.
+    fn all_off(&self) -> BoxFuture<'_, Result<(), HardwareError>>;
+}
+
+/// A raw view from the scanner shim: PLY bytes in the scanner frame.
+#[derive(Debug, Clone)]
+pub struct RawView {
+    pub ply: Vec<u8>,
+    /// The shim's `X-Frame-Info` JSON.
+    pub frame_info: serde_json::Value,
+}
+
+/// Scan settings sent with `POST /scan`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ScanRequest {
+    pub exposure_ms: f64,
+    pub laser_power: u32,
+    pub timeout_ms: u64,
+}
+
+/// The scanner shim, real or simulated.
+pub trait Scanner: Send + Sync {
+    fn status(&self) -> watch::Receiver<ScannerStatus>;
+    fn scan(&self, request: ScanRequest) -> BoxFuture<'_, Result<RawView, HardwareError>>;
+}
