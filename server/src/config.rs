@@ -23,6 +23,8 @@ pub struct Settings {
     pub sampling: crate::scan_settings::SamplingSettings,
     pub align: crate::scan_settings::AlignSettings,
     pub damage: crate::scan_settings::DamageSettings,
+    /// How the daemon runs a job on the cell: scan views, re-scan tolerances.
+    pub job: crate::executor::JobSettings,
 }
 
 impl Settings {
@@ -111,6 +113,9 @@ pub enum ConfigError {
         value: String,
         expected: &'static str,
     },
+    /// A section whose values do not fit together.
+    #[error("config file {path}: {reason}")]
+    Invalid { path: PathBuf, reason: String },
 }
 
 impl Settings {
@@ -165,6 +170,12 @@ impl Settings {
                 key: "database.url",
                 value: url.clone(),
                 expected: "empty (SQLite in the data directory) or a postgres:// URL",
+            });
+        }
+        if let Err(reason) = self.job.validate() {
+            return Err(ConfigError::Invalid {
+                path: path.to_owned(),
+                reason,
             });
         }
         let tol = self.io.stl_weld_tolerance_mm;

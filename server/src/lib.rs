@@ -9,6 +9,7 @@ pub mod auth;
 pub mod cli;
 pub mod config;
 pub mod events;
+pub mod executor;
 pub mod hardware;
 pub mod http;
 pub mod jobs;

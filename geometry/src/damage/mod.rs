@@ -10,6 +10,8 @@
 //! and a region's rim is recovered by growing from confident seeds into
 //! neighbours that are only slightly below the nominal.
 
+pub mod deviation;
+
 use std::collections::VecDeque;
 
 use parry3d_f64::query::PointQuery;

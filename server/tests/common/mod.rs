@@ -76,7 +76,24 @@ pub async fn spawn_app(data_dir: &Path) -> TestApp {
 }
 
 pub async fn spawn_app_with(data_dir: &Path, executor: Arc<ScriptedExecutor>) -> TestApp {
-    let app = Application::build(settings(data_dir), executor.clone())
+    spawn(settings(data_dir), executor.clone(), executor).await
+}
+
+/// Starts the daemon with `settings` and a real executor (`executor` in the
+/// returned `TestApp` is then an unused scripted one).
+pub async fn spawn_app_with_executor(
+    settings: Settings,
+    executor: Arc<dyn mendcell::jobs::StepExecutor>,
+) -> TestApp {
+    spawn(settings, executor, Arc::new(ScriptedExecutor::new())).await
+}
+
+async fn spawn(
+    settings: Settings,
+    executor: Arc<dyn mendcell::jobs::StepExecutor>,
+    scripted: Arc<ScriptedExecutor>,
+) -> TestApp {
+    let app = Application::build(settings, executor)
         .await
         .expect("the daemon starts");
     let port = app.port();
@@ -106,7 +123,7 @@ pub async fn spawn_app_with(data_dir: &Path, executor: Arc<ScriptedExecutor>) ->
         admin: tokens[0].clone(),
         operator: tokens[1].clone(),
         viewer: tokens[2].clone(),
-        executor,
+        executor: scripted,
         runner,
         stop: Some(stop),
         handle: Some(handle),

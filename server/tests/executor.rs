@@ -1,0 +1,167 @@
+//! The cell executor drives a job through its geometry steps on a cell whose
+//! scanner renders a generated worn part (mend-geometry's synth model) — the
+//! same code path the daemon takes with the simulated or the real cell.
+
+mod common;
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use futures_util::future::BoxFuture;
+use mend_geometry::gcode::Program;
+use mend_geometry::io::{self, PlyWriteOptions, StlFormat};
+use mend_geometry::synth::{
+    default_scene, simulate_view, standard_case, DamageCase, DamageKind, PartKind, ScanScene,
+    ScannerModel,
+};
+use mendcell::executor::{Calibration, CellExecutor, CellOps, ProgramKind, SimHint};
+use mendcell::hardware::{HardwareError, ProgramReport, RawView};
+use serde_json::Value;
+
+/// A cell whose scanner renders `scene`; programs "run" instantly and are recorded.
+struct SynthCell {
+    scene: ScanScene,
+    programs: Mutex<Vec<(String, ProgramKind)>>,
+    stops: Mutex<u32>,
+}
+
+impl CellOps for SynthCell {
+    fn scan_at(&self, a_deg: f64, b_deg: f64) -> BoxFuture<'_, Result<RawView, HardwareError>> {
+        Box::pin(async move {
+            let scene = self.scene.clone();
+            let view = tokio::task::spawn_blocking(move || {
+                simulate_view(&scene, &ScannerModel::default(), a_deg, b_deg, 7)
+            })
+            .await
+            .map_err(|e| HardwareError::Device {
+                device: "scanner",
+                detail: e.to_string(),
+            })?
+            .map_err(|e| HardwareError::Device {
+                device: "scanner",
+                detail: e.to_string(),
+            })?;
+            let mut ply = Vec::new();
+            io::write_ply(
+                &mut ply,
+                &view.cloud_in_scanner,
+                &[],
+                &PlyWriteOptions::default(),
+                "view",
+            )
+            .map_err(|e| HardwareError::Device {
+                device: "scanner",
+                detail: e.to_string(),
+            })?;
+            Ok(RawView {
+                ply,
+                frame_info: serde_json::json!({"frame_index": 0}),
+            })
+        })
+    }
+
+    fn run_program(
+        &self,
+        _job_id: i64,
+        name: String,
+        _program: Program,
+        kind: ProgramKind,
+    ) -> BoxFuture<'_, Result<ProgramReport, HardwareError>> {
+        self.programs.lock().unwrap().push((name, kind));
+        Box::pin(async { Ok(ProgramReport::default()) })
+    }
+
+    fn stop(&self) -> BoxFuture<'_, ()> {
+        *self.stops.lock().unwrap() += 1;
+        Box::pin(async {})
+    }
+
+    fn calibration(&self) -> Calibration {
+        Calibration {
+            machine_from_scanner: self.scene.machine_from_scanner,
+            table: self.scene.table,
+            version: "synth-default".into(),
+        }
+    }
+
+    fn sim_hint(&self, _hint: SimHint) {}
+}
+
+async fn wait_for_state(app: &common::TestApp, id: i64, prefix: &str, secs: u64) -> Value {
+    let deadline = std::time::Instant::now() + Duration::from_secs(secs);
+    loop {
+        let (_, job) = app.get(&format!("/api/v1/jobs/{id}"), &app.operator).await;
+        let state = job["job"]["state"].as_str().unwrap_or("").to_owned();
+        if state.starts_with(prefix) {
+            return job;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "job {id} did not reach `{prefix}` in {secs} s; it is `{state}`: {job:#}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn scan_align_extract_run_on_the_cell_and_store_their_artifacts() {
+    let part = standard_case(PartKind::Die, DamageCase::One(DamageKind::Cavity)).unwrap();
+    let scene = default_scene(part);
+    let mut stl = Vec::new();
+    io::write_stl(&mut stl, scene.part.nominal(), StlFormat::Binary, "die").unwrap();
+    let truth = scene.machine_from_nominal;
+    let cell = Arc::new(SynthCell {
+        scene,
+        programs: Mutex::new(Vec::new()),
+        stops: Mutex::new(0),
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let mut settings = common::settings(dir.path());
+    settings.server.max_upload_mb = 16;
+    let executor = Arc::new(CellExecutor::new(Arc::new(settings.clone()), cell.clone()));
+    let app = common::spawn_app_with_executor(settings, executor).await;
+
+    let (status, body) = app.upload(&app.operator, stl, "{}").await;
+    assert_eq!(status, 201, "{body}");
+    let id = body["job"]["id"].as_i64().unwrap();
+    let (status, body) = app
+        .post(&format!("/api/v1/jobs/{id}/start"), &app.operator)
+        .await;
+    assert_eq!(status, 200, "{body}");
+    // Until the strategy step exists `prepare` fails; everything before it
+    // must have run and stored its artifacts by then.
+    let job = wait_for_state(&app, id, "failed", 300).await;
+    let failed_step = job["job"]["state"].as_str().unwrap();
+    assert_eq!(failed_step, "failed:prepare", "{job:#}");
+    let artifacts = job["artifacts"].as_array().unwrap();
+    let count = |kind: &str| artifacts.iter().filter(|a| a["kind"] == kind).count();
+    assert_eq!(
+        count("raw_view"),
+        6,
+        "one raw view per configured table angle"
+    );
+    assert_eq!(count("scan_plan"), 1);
+    assert_eq!(count("merged_scan"), 1);
+    assert_eq!(count("clean_scan"), 1);
+    assert_eq!(count("alignment"), 1);
+    assert_eq!(count("damage"), 1);
+
+    // The stored alignment matches where the part really is.
+    let report_id = artifacts.iter().find(|a| a["kind"] == "report").unwrap()["id"]
+        .as_i64()
+        .unwrap();
+    let (_, report) = app
+        .get(
+            &format!("/api/v1/jobs/{id}/artifacts/{report_id}"),
+            &app.operator,
+        )
+        .await;
+    let rows: [[f64; 4]; 4] =
+        serde_json::from_value(report["machine_from_nominal"].clone()).unwrap();
+    let est = mendcell::scan_plan::isometry_from_rows(&rows).unwrap();
+    let placement = (est.translation.vector - truth.translation.vector).norm();
+    assert!(placement < 0.05, "placement error {placement} mm");
+    let regions = report["damage"]["regions"].as_array().unwrap();
+    assert_eq!(regions.len(), 1, "one cavity, one region: {regions:#?}");
+    app.stop().await;
+}
