@@ -1,6 +1,7 @@
 //! Everything the cell announces, as one typed enum on a broadcast channel.
 //! WebSocket clients subscribe to topics: `jobs` (every job event),
-//! `job:<id>` (one job) and `cell` (status, e-stop).
+//! `job:<id>` (one job), `cell` (status, faults, e-stop) and `position`
+//! (machine position only).
 
 use serde::Serialize;
 
@@ -31,6 +32,13 @@ pub enum CellEvent {
     CellStatus {
         snapshot: crate::hardware::CellSnapshot,
     },
+    /// The machine position alone (topic `position`), at `cell.status_hz`.
+    Position {
+        position: crate::hardware::AxesPosition,
+        state: crate::hardware::MotionState,
+        program_line: Option<u64>,
+        time_ms: u64,
+    },
     /// A device fault or a safety action the cell took (topic `cell`).
     Fault {
         /// `motion`, `torch`, `scanner` or `cell`.
@@ -47,10 +55,14 @@ impl CellEvent {
             CellEvent::JobTransition { job_id, .. } | CellEvent::StepProgress { job_id, .. } => {
                 Some(*job_id)
             }
-            CellEvent::EStop { .. } | CellEvent::CellStatus { .. } | CellEvent::Fault { .. } => {
-                None
-            }
+            CellEvent::EStop { .. }
+            | CellEvent::CellStatus { .. }
+            | CellEvent::Position { .. }
+            | CellEvent::Fault { .. } => None,
         };
+        if let CellEvent::Position { .. } = self {
+            return topic == "position";
+        }
         match job {
             Some(id) => topic == "jobs" || topic.strip_prefix("job:") == Some(&id.to_string()),
             None => topic == "cell",
@@ -62,6 +74,7 @@ impl CellEvent {
 pub fn valid_topic(topic: &str) -> bool {
     topic == "jobs"
         || topic == "cell"
+        || topic == "position"
         || topic
             .strip_prefix("job:")
             .is_some_and(|id| id.parse::<i64>().is_ok())

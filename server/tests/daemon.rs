@@ -456,7 +456,17 @@ async fn every_route_is_in_the_openapi_document() {
     let doc: Value = r.json().await.unwrap();
     assert!(doc["openapi"].as_str().unwrap().starts_with("3."));
     let routes = mendcell::http::routes();
-    assert_eq!(routes.len(), 11);
+    // And the other way round: nothing documented that is not served.
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        for method in item.as_object().unwrap().keys() {
+            assert!(
+                routes
+                    .iter()
+                    .any(|(m, p)| p == path && m.eq_ignore_ascii_case(method)),
+                "{method} {path} is documented but not routed"
+            );
+        }
+    }
     for (method, path) in routes {
         assert!(
             doc["paths"][path][method.to_lowercase()].is_object(),
@@ -532,5 +542,96 @@ async fn websocket_clients_choose_their_topics() {
         .await
         .unwrap();
     assert_eq!(r.status(), 422);
+    app.stop().await;
+}
+
+/// Admins manage tokens and users over the API; nobody else can, and a
+/// revoked token stops working at once.
+#[tokio::test]
+async fn admins_create_and_revoke_tokens_and_users_others_cannot() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app(dir.path()).await;
+    let body = serde_json::json!({"name": "mes-line-3", "role": "operator"});
+    for token in [&app.operator, &app.viewer] {
+        let r = app
+            .client
+            .post(app.url("/api/v1/admin/tokens"))
+            .bearer_auth(token)
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status().as_u16(), 403);
+    }
+    let r = app
+        .client
+        .post(app.url("/api/v1/admin/tokens"))
+        .bearer_auth(&app.admin)
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 201);
+    let created: serde_json::Value = r.json().await.unwrap();
+    let secret = created["token"].as_str().unwrap().to_owned();
+    let (status, _) = app.get("/api/v1/jobs", &secret).await;
+    assert_eq!(status, 200, "the new token works");
+    let (status, list) = app.get("/api/v1/admin/tokens", &app.admin).await;
+    assert_eq!(status, 200);
+    let listed = list
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["name"] == "mes-line-3")
+        .expect("listed");
+    assert!(listed.get("token").is_none() && !list.to_string().contains(&secret));
+    let id = listed["id"].as_i64().unwrap();
+    let r = app
+        .client
+        .delete(app.url(&format!("/api/v1/admin/tokens/{id}")))
+        .bearer_auth(&app.admin)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 204);
+    let (status, _) = app.get("/api/v1/jobs", &secret).await;
+    assert_eq!(status, 401, "a revoked token is refused");
+
+    // Bad role and short password are 422; a user can then log in.
+    let r = app
+        .client
+        .post(app.url("/api/v1/admin/users"))
+        .bearer_auth(&app.admin)
+        .json(&serde_json::json!({"name": "ana", "role": "boss", "password": "long enough"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 422);
+    let r = app
+        .client
+        .post(app.url("/api/v1/admin/users"))
+        .bearer_auth(&app.admin)
+        .json(&serde_json::json!({"name": "ana", "role": "operator", "password": "short"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 422);
+    let r = app
+        .client
+        .post(app.url("/api/v1/admin/users"))
+        .bearer_auth(&app.admin)
+        .json(&serde_json::json!({"name": "ana", "role": "operator", "password": "long enough"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 201);
+    let r = app
+        .client
+        .post(app.url("/api/v1/login"))
+        .json(&serde_json::json!({"name": "ana", "password": "long enough"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
     app.stop().await;
 }

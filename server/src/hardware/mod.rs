@@ -241,3 +241,4 @@ pub trait Scanner: Send + Sync {
     fn status(&self) -> watch::Receiver<ScannerStatus>;
     fn scan(&self, request: ScanRequest) -> BoxFuture<'_, Result<RawView, HardwareError>>;
 }
+pub mod publish;

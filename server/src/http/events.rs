@@ -23,7 +23,7 @@ use crate::events::valid_topic;
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
 pub struct EventsQuery {
-    /// Comma-separated topics: `jobs`, `job:<id>`, `cell`.
+    /// Comma-separated topics: `jobs`, `job:<id>`, `cell`, `position`.
     pub topics: Option<String>,
 }
 
@@ -73,7 +73,9 @@ fn parse_topics<'a>(topics: impl Iterator<Item = &'a str>) -> Result<BTreeSet<St
             if valid_topic(t) {
                 Ok(t.to_owned())
             } else {
-                Err(format!("unknown topic `{t}`; use jobs, job:<id> or cell"))
+                Err(format!(
+                    "unknown topic `{t}`; use jobs, job:<id>, cell or position"
+                ))
             }
         })
         .collect()

@@ -3,6 +3,7 @@
 //! store, and answer JSON; every error has the shape
 //! `{"error": {"code": "...", "message": "..."}}`.
 
+mod admin;
 mod auth;
 mod error;
 mod events;
@@ -54,6 +55,15 @@ fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
         ("GET", "/api/v1/cell/status", get(jobs::cell_status)),
         ("POST", "/api/v1/cell/estop", post(jobs::estop)),
         ("GET", "/api/v1/events", get(events::events)),
+        ("GET", "/api/v1/admin/tokens", get(admin::list_tokens)),
+        ("POST", "/api/v1/admin/tokens", post(admin::create_token)),
+        (
+            "DELETE",
+            "/api/v1/admin/tokens/{id}",
+            axum::routing::delete(admin::delete_token),
+        ),
+        ("GET", "/api/v1/admin/users", get(admin::list_users)),
+        ("POST", "/api/v1/admin/users", post(admin::create_user)),
     ]
 }
 

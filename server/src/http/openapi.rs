@@ -3,7 +3,7 @@
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use super::{auth, events, jobs};
+use super::{admin, auth, events, jobs};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -20,6 +20,11 @@ use super::{auth, events, jobs};
         jobs::cell_status,
         jobs::estop,
         events::events,
+        admin::list_tokens,
+        admin::create_token,
+        admin::delete_token,
+        admin::list_users,
+        admin::create_user,
     ),
     components(schemas(crate::events::CellEvent, crate::auth::Role)),
     modifiers(&Security),

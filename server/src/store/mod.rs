@@ -102,6 +102,15 @@ pub struct ArtifactRecord {
     pub content_type: String,
 }
 
+/// An API token as listed to admins.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct TokenRecord {
+    pub id: i64,
+    pub name: String,
+    pub role: String,
+    pub created_at: String,
+}
+
 /// A user that may log in.
 #[derive(Debug, Clone, PartialEq)]
 pub struct UserRecord {
@@ -485,6 +494,49 @@ impl Store {
             .await?;
         row.map(|r| Ok((r.try_get("name")?, r.try_get("role")?)))
             .transpose()
+    }
+
+    /// Every API token (never its secret: only the hash is stored).
+    pub async fn list_tokens(&self) -> Result<Vec<TokenRecord>> {
+        let rows = sqlx::query("SELECT id, name, role, created_at FROM tokens ORDER BY id")
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(TokenRecord {
+                    id: r.try_get("id")?,
+                    name: r.try_get("name")?,
+                    role: r.try_get("role")?,
+                    created_at: r.try_get("created_at")?,
+                })
+            })
+            .collect()
+    }
+
+    /// Revokes a token; `false` when there was none with this id.
+    pub async fn delete_token(&self, id: i64) -> Result<bool> {
+        let _guard = self.write.lock().await;
+        let done = sqlx::query("DELETE FROM tokens WHERE id = $1")
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(done.rows_affected() > 0)
+    }
+
+    /// Every user (name, role, created), without password hashes.
+    pub async fn list_users(&self) -> Result<Vec<(String, String, String)>> {
+        let rows = sqlx::query("SELECT name, role, created_at FROM users ORDER BY name")
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter()
+            .map(|r| {
+                Ok((
+                    r.try_get("name")?,
+                    r.try_get("role")?,
+                    r.try_get("created_at")?,
+                ))
+            })
+            .collect()
     }
 
     /// Stores a login session by the sha256 of its cookie value.
