@@ -1,0 +1,192 @@
+//! The PTA torch: the Arduino bridge in front of the Eutronic GAP 3000's X14
+//! connector (PROTOCOLS.md "PTA bridge"), its driver ([`bridge`]), a
+//! simulator speaking the same protocol ([`sim`]) and the `[torch]`
+//! settings.
+
+pub mod bridge;
+pub mod protocol;
+pub mod sim;
+
+use serde::Deserialize;
+
+/// `[torch]` in config.toml.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TorchSettings {
+    /// `sim` (the Rust bridge simulator) or `serial` (the Arduino on `device`).
+    pub kind: TorchKind,
+    /// Serial device of the bridge (a udev rule gives it a stable name).
+    pub device: String,
+    /// Serial speed; the firmware runs 115200 8N1.
+    pub baud: u32,
+    /// What a set-point code means at the supply: `[code, amperes]` points,
+    /// interpolated linearly; codes strictly increasing from 0 to 63.
+    pub current_a: Vec<[f64; 2]>,
+    /// The same for the powder-gas flow: `[code, l/min]`.
+    pub gas_l_per_min: Vec<[f64; 2]>,
+    /// Gas on for at least this long before the arc strikes, s.
+    pub pre_flow_s: f64,
+    /// Gas kept on for at least this long after the arc goes off, s.
+    pub post_flow_s: f64,
+    /// Every command must be acknowledged within this, ms.
+    pub ack_timeout_ms: u64,
+}
+
+/// Which bridge the daemon talks to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum TorchKind {
+    #[default]
+    Sim,
+    Serial,
+}
+
+impl Default for TorchSettings {
+    fn default() -> Self {
+        TorchSettings {
+            kind: TorchKind::Sim,
+            device: "/dev/pta_bridge".to_owned(),
+            baud: 115_200,
+            // Thesis §4.4 example: P10 = 10 A, i.e. one ampere per code.
+            current_a: vec![[0.0, 0.0], [63.0, 63.0]],
+            gas_l_per_min: vec![[0.0, 0.0], [63.0, 6.3]],
+            pre_flow_s: 2.0,
+            post_flow_s: 3.0,
+            ack_timeout_ms: 150,
+        }
+    }
+}
+
+impl TorchSettings {
+    /// The code tables and timing the driver and the cell use, or what is
+    /// wrong with them (`key`, the value, what is expected).
+    pub fn tables(&self) -> Result<TorchTables, (&'static str, String, &'static str)> {
+        let current = CodeTable::new(&self.current_a)
+            .map_err(|e| ("torch.current_a", format!("{:?}", self.current_a), e))?;
+        let gas = CodeTable::new(&self.gas_l_per_min).map_err(|e| {
+            (
+                "torch.gas_l_per_min",
+                format!("{:?}", self.gas_l_per_min),
+                e,
+            )
+        })?;
+        for (key, v) in [
+            ("torch.pre_flow_s", self.pre_flow_s),
+            ("torch.post_flow_s", self.post_flow_s),
+        ] {
+            if !(v.is_finite() && (0.0..=60.0).contains(&v)) {
+                return Err((key, v.to_string(), "0 to 60 s"));
+            }
+        }
+        if !(10..=5000).contains(&self.ack_timeout_ms) {
+            return Err((
+                "torch.ack_timeout_ms",
+                self.ack_timeout_ms.to_string(),
+                "10 to 5000 ms (the bridge's watchdog is 300 ms)",
+            ));
+        }
+        Ok(TorchTables { current, gas })
+    }
+}
+
+/// What the two 6-bit set-points mean in physical units.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TorchTables {
+    pub current: CodeTable,
+    pub gas: CodeTable,
+}
+
+impl Default for TorchTables {
+    fn default() -> Self {
+        TorchSettings::default()
+            .tables()
+            .expect("the default torch tables are valid")
+    }
+}
+
+/// Largest set-point code (six bits, thesis §4.4).
+pub const MAX_CODE: u8 = 63;
+
+/// A piecewise-linear map from set-point code (0–63) to a physical value.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CodeTable {
+    points: Vec<(f64, f64)>,
+}
+
+impl CodeTable {
+    /// `points` are `[code, value]`, codes strictly increasing, the first 0,
+    /// the last 63, values finite and not decreasing (more code, more output).
+    pub fn new(points: &[[f64; 2]]) -> Result<CodeTable, &'static str> {
+        const EXPECTED: &str = "[code, value] points with codes strictly increasing from 0 to 63 and finite, non-decreasing values";
+        if points.len() < 2 {
+            return Err(EXPECTED);
+        }
+        let ok_pairs = points
+            .windows(2)
+            .all(|w| w[0][0] < w[1][0] && w[0][1] <= w[1][1]);
+        let finite = points.iter().all(|p| p[0].is_finite() && p[1].is_finite());
+        if !ok_pairs || !finite || points[0][0] != 0.0 || points[points.len() - 1][0] != 63.0 {
+            return Err(EXPECTED);
+        }
+        Ok(CodeTable {
+            points: points.iter().map(|p| (p[0], p[1])).collect(),
+        })
+    }
+
+    /// The physical value of `code` (codes above 63 read as 63).
+    pub fn value(&self, code: u8) -> f64 {
+        let c = f64::from(code.min(MAX_CODE));
+        for w in self.points.windows(2) {
+            let ((c0, v0), (c1, v1)) = (w[0], w[1]);
+            if c <= c1 {
+                return v0 + (v1 - v0) * (c - c0) / (c1 - c0);
+            }
+        }
+        self.points[self.points.len() - 1].1
+    }
+
+    /// The code whose value is closest to `value` (what a post-processor emits).
+    pub fn code_for(&self, value: f64) -> u8 {
+        (0..=MAX_CODE)
+            .min_by(|&a, &b| {
+                (self.value(a) - value)
+                    .abs()
+                    .total_cmp(&(self.value(b) - value).abs())
+            })
+            .unwrap_or(0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_current_table_matches_thesis_example() {
+        let t = TorchTables::default();
+        assert_eq!(t.current.value(10), 10.0);
+        assert_eq!(t.current.code_for(10.2), 10);
+        assert!((t.gas.value(63) - 6.3).abs() < 1e-12);
+    }
+
+    #[test]
+    fn calibration_curve_interpolates_between_points() {
+        let t = CodeTable::new(&[[0.0, 0.0], [32.0, 100.0], [63.0, 300.0]]).unwrap();
+        assert_eq!(t.value(16), 50.0);
+        assert!((t.value(40) - (100.0 + 200.0 * 8.0 / 31.0)).abs() < 1e-9);
+        assert_eq!(t.value(200), 300.0);
+    }
+
+    #[test]
+    fn bad_tables_are_refused() {
+        assert!(CodeTable::new(&[[0.0, 0.0]]).is_err());
+        assert!(CodeTable::new(&[[0.0, 0.0], [40.0, 1.0]]).is_err());
+        assert!(CodeTable::new(&[[0.0, 5.0], [63.0, 1.0]]).is_err());
+        assert!(CodeTable::new(&[[0.0, 0.0], [63.0, f64::NAN]]).is_err());
+        let s = TorchSettings {
+            pre_flow_s: -1.0,
+            ..TorchSettings::default()
+        };
+        assert_eq!(s.tables().unwrap_err().0, "torch.pre_flow_s");
+    }
+}
