@@ -23,6 +23,10 @@ pub struct Settings {
     pub sampling: crate::scan_settings::SamplingSettings,
     pub align: crate::scan_settings::AlignSettings,
     pub damage: crate::scan_settings::DamageSettings,
+    /// The PTA torch bridge, the scanner shim and the cell's interlocks (issue #7).
+    pub torch: crate::hardware::torch::TorchSettings,
+    pub scanner: crate::hardware::scanner::ScannerSettings,
+    pub cell: crate::hardware::cell::CellSettings,
 }
 
 impl Settings {
@@ -174,6 +178,14 @@ impl Settings {
                 key: "io.stl_weld_tolerance_mm",
                 value: tol.to_string(),
                 expected: "0 to 0.1 mm (larger merges real features of a part)",
+            });
+        }
+        if let Err((key, value, expected)) = crate::hardware::cell::check_settings(self) {
+            return Err(ConfigError::OutOfRange {
+                path: path.to_owned(),
+                key,
+                value,
+                expected,
             });
         }
         Ok(())

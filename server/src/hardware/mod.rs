@@ -16,6 +16,10 @@
 //! - `scanner/`: the scanner shim client and the simulated shim.
 //! - `cell`: owns one of each, enforces the interlocks, publishes [`CellSnapshot`].
 
+pub mod cell;
+pub mod scanner;
+pub mod torch;
+
 use futures_util::future::BoxFuture;
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
@@ -82,6 +86,9 @@ pub struct TorchStatus {
     pub gas_l_per_min: f64,
     /// The bridge's watchdog dropped the relays; `HELLO` re-arms it.
     pub watchdog_tripped: bool,
+    /// Why the link is not trusted (garbage, no acknowledgement, closed),
+    /// in words for the operator; cleared by a successful `HELLO`.
+    pub fault: Option<String>,
 }
 
 /// Scanner shim status.
