@@ -1044,3 +1044,24 @@ async fn client_connected_soon(cell: &Cell) -> bool {
     let snap = cell.snapshot();
     wait_for(Duration::from_secs(2), || snap.borrow().scanner.connected).await
 }
+
+#[tokio::test(start_paused = true)]
+async fn snapshot_merges_the_device_statuses_at_status_hz() {
+    let f = fixture().await;
+    let snap = f.cell.snapshot();
+    let t0 = snap.borrow().time_ms;
+    f.motion.status.send_modify(|s| {
+        s.position.a = 45.0;
+        s.feed_mm_per_min = 600.0;
+    });
+    f.cell.torch().set_current(20).await.unwrap();
+    // One period of a 10 Hz publisher.
+    tokio::time::sleep(Duration::from_millis(110)).await;
+    let s = snap.borrow().clone();
+    assert_eq!(s.motion.position.a, 45.0);
+    assert_eq!(s.torch.current_code, 20);
+    assert_eq!(s.torch.current_a, 20.0);
+    assert!(s.torch.connected && !s.estop);
+    assert_eq!(s.kind, "sim");
+    assert!(s.time_ms >= t0);
+}

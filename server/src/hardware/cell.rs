@@ -786,3 +786,56 @@ async fn supervise(inner: Arc<Inner>) {
         inner.publish();
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::path::Path;
+
+    use crate::config::ConfigError;
+    use crate::Settings;
+
+    fn rejected_key(toml: &str) -> &'static str {
+        match Settings::from_toml(toml, Path::new("c.toml")) {
+            Err(ConfigError::OutOfRange { key, .. }) => key,
+            other => panic!("{toml:?} was not refused as out of range: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn out_of_range_torch_scanner_and_cell_settings_are_refused() {
+        assert_eq!(
+            rejected_key("[torch]\npre_flow_s = -1.0"),
+            "torch.pre_flow_s"
+        );
+        assert_eq!(
+            rejected_key("[torch]\ncurrent_a = [[0.0, 0.0], [40.0, 10.0]]"),
+            "torch.current_a"
+        );
+        assert_eq!(
+            rejected_key("[torch]\nack_timeout_ms = 0"),
+            "torch.ack_timeout_ms"
+        );
+        assert_eq!(rejected_key("[scanner]\nurl = \"ftp://x\""), "scanner.url");
+        assert_eq!(
+            rejected_key("[scanner]\nlaser_power = 5000"),
+            "scanner.laser_power"
+        );
+        assert_eq!(rejected_key("[cell]\nstatus_hz = 0.5"), "cell.status_hz");
+        assert_eq!(
+            rejected_key("[cell]\nclearance_up_code = 100"),
+            "cell.clearance_up_code"
+        );
+        assert_eq!(
+            rejected_key("[cell]\nclearance_up_code = 110\nclearance_down_code = 110"),
+            "cell.clearance_down_code"
+        );
+    }
+
+    #[test]
+    fn unknown_torch_kind_is_a_parse_error() {
+        assert!(matches!(
+            Settings::from_toml("[torch]\nkind = \"usb\"", Path::new("c.toml")),
+            Err(ConfigError::Parse { .. })
+        ));
+    }
+}

@@ -134,6 +134,19 @@ impl SimShimState {
     }
 }
 
+impl SimShimState {
+    /// The simulated shim of `[scanner]` (its noise, frame size and seed)
+    /// looking at `scene`, with the table at home.
+    pub fn from_settings(settings: &super::ScannerSettings, scene: ScanScene) -> SimShimState {
+        SimShimState::new(
+            SimTable::default(),
+            SimPart::new(scene),
+            settings.sim_model(),
+            settings.sim_seed,
+        )
+    }
+}
+
 /// The shim's routes.
 pub fn router(state: SimShimState) -> Router {
     Router::new()

@@ -288,6 +288,12 @@ impl Inner {
     }
 
     async fn relay(&self, name: &str, on: bool) -> Result<(), HardwareError> {
+        if name == "ARC" && on && self.status.borrow().watchdog_tripped {
+            // The bridge would refuse it too (ERR 4); say why here.
+            return Err(HardwareError::Interlock(
+                "the bridge dropped its relays (watchdog or reboot); it takes ARC 1 only after HELLO (reset the cell)".into(),
+            ));
+        }
         self.command(&format!("{name} {}", u8::from(on))).await?;
         self.status.send_modify(|s| match name {
             "PILOT" => s.pilot = on,

@@ -9,6 +9,8 @@ pub mod sim;
 
 use serde::Deserialize;
 
+use crate::hardware::HardwareError;
+
 /// `[torch]` in config.toml.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -87,6 +89,23 @@ impl TorchSettings {
         }
         Ok(TorchTables { current, gas })
     }
+}
+
+/// The simulated bridge (`kind = "sim"`) on an in-memory link and the driver
+/// greeting it: what the daemon and `mendcell demo` start.
+pub async fn start_sim(
+    settings: &TorchSettings,
+) -> Result<(bridge::PtaBridge, sim::BridgeSim), HardwareError> {
+    let tables = settings
+        .tables()
+        .map_err(|(key, value, expected)| HardwareError::Device {
+            device: "torch",
+            detail: format!("config {key} = {value}: expected {expected}"),
+        })?;
+    let (host, sim) = sim::BridgeSim::duplex();
+    let ack = std::time::Duration::from_millis(settings.ack_timeout_ms);
+    let bridge = bridge::PtaBridge::connect(host, tables, ack).await?;
+    Ok((bridge, sim))
 }
 
 /// What the two 6-bit set-points mean in physical units.
