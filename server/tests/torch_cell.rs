@@ -610,6 +610,9 @@ impl Scanner for FakeScanner {
 }
 
 struct Fixture {
+    /// Copies bytes between the driver's link and the bridge's: abort it to
+    /// pull the USB cable.
+    cable: tokio::task::JoinHandle<()>,
     cell: Arc<Cell>,
     motion: Arc<FakeMotion>,
     sim: BridgeSim,
@@ -626,7 +629,15 @@ fn config() -> CellConfig {
 }
 
 async fn fixture() -> Fixture {
-    let (bridge, sim) = bridge_pair().await;
+    let (host, mut cable_host) = tokio::io::duplex(4096);
+    let (mut cable_bridge, bridge_end) = tokio::io::duplex(4096);
+    let sim = BridgeSim::spawn(bridge_end);
+    let cable = tokio::spawn(async move {
+        let _ = tokio::io::copy_bidirectional(&mut cable_host, &mut cable_bridge).await;
+    });
+    let bridge = PtaBridge::connect(host, TorchTables::default(), ACK)
+        .await
+        .unwrap();
     let motion = FakeMotion::new();
     let (status, _) = watch::channel(ScannerStatus::default());
     let scanner = Arc::new(FakeScanner {
@@ -644,6 +655,7 @@ async fn fixture() -> Fixture {
     assert!(cell.snapshot().borrow().estop, "the cell starts latched");
     cell.reset("test").await.unwrap();
     Fixture {
+        cable,
         cell: Arc::new(cell),
         motion,
         sim,
@@ -1064,4 +1076,31 @@ async fn snapshot_merges_the_device_statuses_at_status_hz() {
     assert!(s.torch.connected && !s.estop);
     assert_eq!(s.kind, "sim");
     assert!(s.time_ms >= t0);
+}
+
+#[tokio::test(start_paused = true)]
+async fn unplugged_bridge_mid_program_is_a_fault_and_the_arc_drops() {
+    let mut f = fixture().await;
+    let run = arc_burning(&f).await;
+    let unplugged = tokio::time::Instant::now();
+    f.cable.abort();
+    let (device, message) = next_fault(&mut f.events).await;
+    assert_eq!(device, "torch");
+    assert!(message.contains("link closed"), "{message}");
+    // Motion stops at once (ARC 0 cannot be sent: the link is gone)…
+    let stopped = f.motion.first_on_test_clock("abort").unwrap() - unplugged;
+    assert!(stopped < Duration::from_millis(50), "{stopped:?}");
+    assert!(run.await.unwrap().is_err());
+    // …and the bridge, still powered, drops the arc within 300 ms.
+    assert!(wait_for(Duration::from_millis(305), || !f.sim.state().arc).await);
+    let dropped = tokio::time::Instant::now() - unplugged;
+    assert!(
+        dropped <= Duration::from_millis(305),
+        "arc dropped {dropped:?} after the unplug"
+    );
+    assert!(f.cell.snapshot().borrow().estop);
+    assert!(
+        f.cell.reset("operator").await.is_err(),
+        "no reset without the bridge"
+    );
 }

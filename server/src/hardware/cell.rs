@@ -524,8 +524,9 @@ impl Inner {
     /// happened and what the cell did.
     async fn fault(&self, device: &str, message: &str) {
         let unconfirmed = self.safe_state(message).await;
-        let mut text =
-            format!("{message}; arc off, motion stopped, e-stop latched: reset to re-arm");
+        let mut text = format!(
+            "{message}; the cell switched the arc off, stopped motion and latched the e-stop: reset to re-arm"
+        );
         for u in unconfirmed {
             text.push_str("; ");
             text.push_str(&u);
