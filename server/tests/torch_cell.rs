@@ -276,6 +276,74 @@ async fn bridge_reboot_drops_outputs_and_needs_hello() {
     assert!(sim.state().arc);
 }
 
+#[tokio::test(start_paused = true)]
+async fn driver_reopens_a_lost_link_and_needs_hello_after() {
+    // Every open reaches a freshly booted bridge (an Arduino resets when
+    // its USB port is opened).
+    let bridges: Arc<Mutex<Vec<BridgeSim>>> = Arc::default();
+    let plugged = Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let open = {
+        let bridges = bridges.clone();
+        let plugged = plugged.clone();
+        move || {
+            let bridges = bridges.clone();
+            let plugged = plugged.clone();
+            async move {
+                if !plugged.load(std::sync::atomic::Ordering::SeqCst) {
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::NotFound,
+                        "unplugged",
+                    ));
+                }
+                let (host, sim) = BridgeSim::duplex();
+                bridges.lock().unwrap().push(sim);
+                Ok(host)
+            }
+            .boxed()
+        }
+    };
+    let first = open().await.unwrap();
+    let bridge = PtaBridge::with_reopen(first, Box::new(open), TorchTables::default(), ACK);
+    bridge.hello().await.unwrap();
+    bridge.pilot(true).await.unwrap();
+    // Unplug: the link closes.
+    plugged.store(false, std::sync::atomic::Ordering::SeqCst);
+    bridges.lock().unwrap().clear();
+    let mut status = bridge.status();
+    assert!(
+        wait_for(Duration::from_millis(50), || !status
+            .borrow_and_update()
+            .connected)
+        .await
+    );
+    assert!(bridge
+        .status()
+        .borrow()
+        .fault
+        .as_deref()
+        .unwrap()
+        .contains("link closed"));
+    assert!(bridge.pilot(true).await.is_err());
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    assert!(!bridge.status().borrow().connected, "nothing to reopen yet");
+    // Plug back in: the driver finds it, the heartbeat gets answers again.
+    plugged.store(true, std::sync::atomic::Ordering::SeqCst);
+    assert!(
+        wait_for(Duration::from_secs(2), || bridge
+            .status()
+            .borrow()
+            .connected)
+        .await
+    );
+    let st = bridge.status().borrow().clone();
+    assert!(st.watchdog_tripped && st.fault.is_some(), "{st:?}");
+    assert!(bridge.arc(true).await.is_err(), "no arc before HELLO");
+    bridge.hello().await.unwrap();
+    bridge.pilot(true).await.unwrap();
+    bridge.arc(true).await.unwrap();
+    assert!(bridges.lock().unwrap()[0].state().arc);
+}
+
 // ------------------------------------------------------------ scanner shim
 
 fn small_model() -> ScannerModel {

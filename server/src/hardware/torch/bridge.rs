@@ -27,6 +27,12 @@ use crate::hardware::{HardwareError, Torch, TorchStatus};
 /// The host sends `HB` this often (PROTOCOLS.md).
 pub const HEARTBEAT: Duration = Duration::from_millis(100);
 
+/// How often a lost link is reopened.
+pub const REOPEN_INTERVAL: Duration = Duration::from_millis(500);
+
+/// Opens the link again (the same shape as `transport::Connector`).
+pub type Reopen<T> = Box<dyn Fn() -> BoxFuture<'static, std::io::Result<T>> + Send + Sync>;
+
 const DEVICE: &str = "torch";
 
 type Writer = Box<dyn AsyncWrite + Unpin + Send>;
@@ -69,6 +75,34 @@ impl PtaBridge {
     where
         T: AsyncRead + AsyncWrite + Unpin + Send + 'static,
     {
+        PtaBridge::start(transport, None, tables, ack_timeout)
+    }
+
+    /// [`PtaBridge::new`] on `transport`, reopening the link with `reopen`
+    /// every [`REOPEN_INTERVAL`] after it is lost (USB cable pulled and
+    /// plugged back). A reopened bridge has rebooted (`BOOT`): the fault
+    /// stays in the status until `HELLO` (an operator's reset).
+    pub fn with_reopen<T>(
+        transport: T,
+        reopen: Reopen<T>,
+        tables: TorchTables,
+        ack_timeout: Duration,
+    ) -> PtaBridge
+    where
+        T: AsyncRead + AsyncWrite + Unpin + Send + 'static,
+    {
+        PtaBridge::start(transport, Some(reopen), tables, ack_timeout)
+    }
+
+    fn start<T>(
+        transport: T,
+        reopen: Option<Reopen<T>>,
+        tables: TorchTables,
+        ack_timeout: Duration,
+    ) -> PtaBridge
+    where
+        T: AsyncRead + AsyncWrite + Unpin + Send + 'static,
+    {
         let (read, write) = tokio::io::split(transport);
         let (status, _) = watch::channel(TorchStatus::default());
         let inner = Arc::new(Inner {
@@ -79,7 +113,7 @@ impl PtaBridge {
             tables,
             ack_timeout,
         });
-        let reader = tokio::spawn(read_loop(inner.clone(), BufReader::new(read)));
+        let reader = tokio::spawn(link_loop(inner.clone(), read, reopen));
         let beat = inner.clone();
         let heartbeat = tokio::spawn(async move {
             let mut tick = tokio::time::interval(HEARTBEAT);
@@ -386,6 +420,31 @@ impl Inner {
             }
             _ => tracing::warn!("bridge: unknown event '{event}'"),
         }
+    }
+}
+
+/// Reads the link until it is lost; then, with `reopen`, opens it again
+/// and carries on.
+async fn link_loop<T>(inner: Arc<Inner>, read: tokio::io::ReadHalf<T>, reopen: Option<Reopen<T>>)
+where
+    T: AsyncRead + AsyncWrite + Unpin + Send + 'static,
+{
+    let mut read = read;
+    loop {
+        read_loop(inner.clone(), BufReader::new(read)).await;
+        let Some(reopen) = &reopen else { return };
+        read = loop {
+            tokio::time::sleep(REOPEN_INTERVAL).await;
+            match reopen().await {
+                Ok(transport) => {
+                    let (r, w) = tokio::io::split(transport);
+                    *inner.writer.lock().await = Box::new(w);
+                    tracing::info!("torch bridge link reopened");
+                    break r;
+                }
+                Err(e) => tracing::debug!("torch bridge link still down: {e}"),
+            }
+        };
     }
 }
 
