@@ -839,7 +839,12 @@ async fn estop_turns_the_arc_off_before_motion_stops() {
     assert_safe(&f, run).await;
     let s = f.sim.state();
     assert!(!s.pilot && !s.powder && s.current_code == 0);
-    // Nothing re-arms by itself.
+    // Nothing re-arms by itself: no motion, no program until a reset.
+    assert!(matches!(
+        f.cell.jog('X', 1.0, 100.0).await,
+        Err(HardwareError::Interlock(_))
+    ));
+    assert!(f.cell.resume().await.is_err());
     let e = f
         .cell
         .run_program("m.nc", None, "G1 X1 F100\n", ProgramKind::Mill)

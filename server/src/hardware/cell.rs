@@ -334,6 +334,29 @@ impl Cell {
             .send(CellEvent::EStop { by: by.to_owned() });
     }
 
+    /// Feed hold: always allowed (it only slows motion to a stop).
+    pub async fn feed_hold(&self) -> Result<(), HardwareError> {
+        self.inner.motion.feed_hold().await
+    }
+
+    /// Resumes after a feed hold; refused while the e-stop is latched.
+    pub async fn resume(&self) -> Result<(), HardwareError> {
+        self.inner.check_not_latched()?;
+        self.inner.motion.resume().await
+    }
+
+    /// Homes the axes; refused while latched or while a program runs.
+    pub async fn home(&self) -> Result<(), HardwareError> {
+        self.inner.check_manual_motion("homing")?;
+        self.inner.motion.home().await
+    }
+
+    /// Jogs one axis; refused while latched or while a program runs.
+    pub async fn jog(&self, axis: char, distance: f64, feed: f64) -> Result<(), HardwareError> {
+        self.inner.check_manual_motion("jogging")?;
+        self.inner.motion.jog(axis, distance, feed).await
+    }
+
     /// An operator re-arms the cell: the bridge greeted again (`HELLO`,
     /// which clears its watchdog latch), every torch output confirmed off,
     /// then the e-stop latch cleared. Refused while a program runs or the
@@ -561,6 +584,22 @@ impl Inner {
         if let Some(t) = off_at {
             tokio::time::sleep_until(t + self.config.post_flow).await;
         }
+    }
+
+    fn check_manual_motion(&self, what: &str) -> Result<(), HardwareError> {
+        let s = self.lock();
+        if s.estop {
+            return Err(HardwareError::Interlock(format!(
+                "{what} refused: the e-stop is latched; reset the cell first"
+            )));
+        }
+        if let Some(r) = &s.running {
+            return Err(HardwareError::Interlock(format!(
+                "{what} refused: program {} is running",
+                r.name
+            )));
+        }
+        Ok(())
     }
 
     fn check_not_latched(&self) -> Result<(), HardwareError> {
