@@ -1177,3 +1177,15 @@ async fn unplugged_bridge_mid_program_is_a_fault_and_the_arc_drops() {
         "no reset without the bridge"
     );
 }
+
+/// The daemon runs these from axum handlers and spawned job tasks.
+#[tokio::test(start_paused = true)]
+async fn cell_futures_are_send() {
+    fn send<F: std::future::Future + Send>(_: F) {}
+    let f = fixture().await;
+    send(f.cell.reset("a"));
+    send(f.cell.estop("a"));
+    send(f.cell.run_program("p", None, "", ProgramKind::Mill));
+    send(f.cell.jog('X', 1.0, 1.0));
+    send(f.cell.home());
+}

@@ -363,7 +363,8 @@ impl Cell {
     /// controller is in alarm or not connected.
     pub async fn reset(&self, by: &str) -> Result<(), HardwareError> {
         let _guard = self.inner.safety.lock().await;
-        if let Some(r) = &self.inner.lock().running {
+        let running = self.inner.lock().running.clone();
+        if let Some(r) = running {
             return Err(HardwareError::Interlock(format!(
                 "program {} is running; abort it before resetting",
                 r.name
@@ -455,7 +456,11 @@ impl Cell {
             kind,
         };
         let result = self.inner.motion.run_program(&program, &handler).await;
+        let latched = self.inner.lock().estop;
         let result = match result {
+            // Latched while it ran (a fault the motion driver did not see
+            // as its own): not a success.
+            Ok(_) if latched => Err(HardwareError::EStop),
             Ok(report) => {
                 // A program that leaves the torch on is finished here.
                 match self.inner.end_of_program().await {
