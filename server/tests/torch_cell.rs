@@ -1085,26 +1085,25 @@ async fn m119_hands_the_view_over_with_the_table_angles() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn m119_through_the_simulated_shim_renders_the_table_pose() {
+async fn m119_through_the_simulated_devices_renders_the_table_pose() {
     let scene = default_scene(standard_case(PartKind::Die, DamageCase::None).unwrap());
-    let table = SimTable::default();
-    let state = SimShimState::new(table.clone(), SimPart::new(scene.clone()), small_model(), 3);
-    let shim = SimShim::spawn(state).await.unwrap();
-    let client = ShimClient::new(&shim.url(), Duration::from_millis(200)).unwrap();
-    // A real clock on a loaded CI box: more watchdog slack than 300 ms.
-    let (host, bridge_end) = tokio::io::duplex(4096);
-    let _sim = BridgeSim::spawn_with_watchdog(bridge_end, Duration::from_secs(5));
-    let bridge = PtaBridge::connect(host, TorchTables::default(), Duration::from_millis(1000))
+    let mut settings = mendcell::Settings::default();
+    settings.scanner.sim_columns = 320;
+    settings.scanner.sim_rows = 240;
+    settings.scanner.health_interval_ms = 200;
+    // A real clock on a loaded CI box: a generous ack timeout.
+    settings.torch.ack_timeout_ms = 1000;
+    let devices = mendcell::hardware::cell::start_sim_devices(&settings, scene.clone())
         .await
         .unwrap();
     let motion = FakeMotion::new();
-    let _follow = table.follow(motion.status());
+    let _follow = devices.table.follow(motion.status());
     let (tx, _events) = broadcast::channel(64);
     let (cell, mut views) = Cell::new(
         motion.clone(),
-        Arc::new(bridge),
-        Arc::new(client),
-        config(),
+        Arc::new(devices.torch),
+        Arc::new(devices.scanner),
+        CellConfig::from_settings(&settings).unwrap(),
         tx,
     );
     cell.reset("test").await.unwrap();
@@ -1122,7 +1121,11 @@ async fn m119_through_the_simulated_shim_renders_the_table_pose() {
     let near = near_share(&residuals(&v.view, &scene, 120.0, -20.0));
     assert!(near > 0.97, "the frame is the scene at (120, -20): {near}");
     assert!(client_connected_soon(&cell).await);
-    drop(shim);
+    assert!(
+        !devices.bridge.state().tripped,
+        "greeted, and the heartbeat keeps it so"
+    );
+    drop(devices.shim);
 }
 
 async fn client_connected_soon(cell: &Cell) -> bool {

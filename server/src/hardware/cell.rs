@@ -158,6 +158,50 @@ impl CellConfig {
     }
 }
 
+/// The simulated torch bridge and scanner shim of `kind = "sim"`, started
+/// from the settings, with the driver and client the cell uses on them.
+pub struct SimDevices {
+    /// The bridge driver, greeted (`HELLO`), over an in-memory link.
+    pub torch: super::torch::bridge::PtaBridge,
+    /// The simulated bridge behind it (state, fault injection).
+    pub bridge: super::torch::sim::BridgeSim,
+    /// The shim client, polling the simulated shim's health.
+    pub scanner: super::scanner::client::ShimClient,
+    /// The simulated shim on a loopback port.
+    pub shim: super::scanner::sim::SimShim,
+    /// The table angles the shim renders at: `table.follow(motion.status())`.
+    pub table: super::scanner::sim::SimTable,
+    /// The part the shim renders: swap it after milling and deposition.
+    pub part: super::scanner::sim::SimPart,
+}
+
+/// Starts [`SimDevices`] for `settings`, the shim looking at `scene`.
+pub async fn start_sim_devices(
+    settings: &crate::Settings,
+    scene: mend_geometry::synth::ScanScene,
+) -> Result<SimDevices, HardwareError> {
+    let (torch, bridge) = super::torch::start_sim(&settings.torch).await?;
+    let state = super::scanner::sim::SimShimState::from_settings(&settings.scanner, scene);
+    let shim = super::scanner::sim::SimShim::spawn(state)
+        .await
+        .map_err(|e| HardwareError::NotConnected {
+            device: "scanner",
+            detail: format!("cannot start the simulated shim on a loopback port ({e})"),
+        })?;
+    let scanner = super::scanner::client::ShimClient::new(
+        &shim.url(),
+        Duration::from_millis(settings.scanner.health_interval_ms),
+    )?;
+    Ok(SimDevices {
+        torch,
+        bridge,
+        scanner,
+        table: shim.state.table.clone(),
+        part: shim.state.part.clone(),
+        shim,
+    })
+}
+
 /// A frame taken by M119, for the job to store.
 #[derive(Debug, Clone)]
 pub struct CapturedView {
