@@ -1191,4 +1191,26 @@ async fn cell_futures_are_send() {
     send(f.cell.run_program("p", None, "", ProgramKind::Mill));
     send(f.cell.jog('X', 1.0, 1.0));
     send(f.cell.home());
+    send(f.cell.feed_hold());
+    send(f.cell.resume());
+}
+
+#[tokio::test(start_paused = true)]
+async fn feed_hold_puts_the_arc_out_and_resume_strikes_it_again() {
+    let f = fixture().await;
+    let run = arc_burning(&f).await;
+    f.cell.feed_hold().await.unwrap();
+    assert!(!f.sim.state().arc, "no arc on a standing torch");
+    let hold = f.motion.first("feed_hold").unwrap();
+    assert!(arc_off_at(&f.sim) < hold, "arc off before the hold");
+    assert!(
+        f.sim.state().pilot && f.sim.state().powder,
+        "pilot and gas stay on"
+    );
+    f.cell.resume().await.unwrap();
+    assert!(f.sim.state().arc);
+    let strikes = commands(&f.sim).iter().filter(|c| *c == "ARC 1").count();
+    assert_eq!(strikes, 2);
+    f.cell.estop("test").await;
+    assert!(run.await.unwrap().is_err());
 }

@@ -243,6 +243,8 @@ struct State {
     clearance: ClearanceUnit,
     gas_on_since: Option<Instant>,
     arc_off_at: Option<Instant>,
+    /// A feed hold put the arc out; resume strikes it again.
+    arc_held: bool,
 }
 
 struct Inner {
@@ -323,6 +325,7 @@ impl Cell {
                 clearance: ClearanceUnit::Up,
                 gas_on_since: None,
                 arc_off_at: None,
+                arc_held: false,
             }),
             snapshot,
             views,
@@ -378,14 +381,40 @@ impl Cell {
             .send(CellEvent::EStop { by: by.to_owned() });
     }
 
-    /// Feed hold: always allowed (it only slows motion to a stop).
+    /// Feed hold: always allowed. A burning arc goes off first: a torch
+    /// standing still over the part melts through it. [`Cell::resume`]
+    /// strikes it again.
     pub async fn feed_hold(&self) -> Result<(), HardwareError> {
+        if self.inner.torch.status().borrow().arc {
+            self.inner.torch.arc(false).await?;
+            let mut s = self.inner.lock();
+            s.arc_off_at = Some(Instant::now());
+            s.arc_held = true;
+        }
         self.inner.motion.feed_hold().await
     }
 
-    /// Resumes after a feed hold; refused while the e-stop is latched.
+    /// Resumes after a feed hold, striking the arc again first if the hold
+    /// put it out (the same interlocks as M100); refused while latched.
     pub async fn resume(&self) -> Result<(), HardwareError> {
         self.inner.check_not_latched()?;
+        let held = self.inner.lock().arc_held;
+        if held {
+            let kind = if self.inner.lock().deposition_armed {
+                ProgramKind::Deposit
+            } else {
+                ProgramKind::Mill
+            };
+            self.inner
+                .check_arc_allowed(kind, "resuming with the arc", 0)?;
+            if !self.inner.torch.status().borrow().pilot {
+                return Err(HardwareError::Interlock(
+                    "resuming with the arc: the pilot arc is off".into(),
+                ));
+            }
+            self.inner.torch.arc(true).await?;
+            self.inner.lock().arc_held = false;
+        }
         self.inner.motion.resume().await
     }
 
@@ -528,6 +557,7 @@ impl Cell {
             let mut s = self.inner.lock();
             s.running = None;
             s.deposition_armed = false;
+            s.arc_held = false;
         }
         self.inner.publish();
         result.map_err(CellError::from)
@@ -566,6 +596,7 @@ impl Inner {
             let mut s = self.lock();
             s.estop = true;
             s.deposition_armed = false;
+            s.arc_held = false;
         }
         let mut unconfirmed = Vec::new();
         // 1. The arc: it is what burns (issue #7: arc off before motion stop).
