@@ -29,6 +29,8 @@ pub struct Settings {
     pub torch: crate::hardware::torch::TorchSettings,
     pub scanner: crate::hardware::scanner::ScannerSettings,
     pub cell: crate::hardware::cell::CellSettings,
+    /// The simulated world behind `kind = "sim"` devices.
+    pub sim: crate::hardware::runtime::SimSettings,
 }
 
 impl Settings {

@@ -8,7 +8,6 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use futures_util::future::BoxFuture;
-use mend_geometry::gcode::Program;
 use mend_geometry::io::{self, PlyWriteOptions, StlFormat};
 use mend_geometry::synth::{
     default_scene, simulate_view, standard_case, DamageCase, DamageKind, PartKind, ScanScene,
@@ -64,7 +63,7 @@ impl CellOps for SynthCell {
         &self,
         _job_id: i64,
         name: String,
-        _program: Program,
+        _program_text: String,
         kind: ProgramKind,
     ) -> BoxFuture<'_, Result<ProgramReport, HardwareError>> {
         self.programs.lock().unwrap().push((name, kind));

@@ -18,7 +18,6 @@ mod steps;
 use std::sync::Arc;
 
 use futures_util::future::BoxFuture;
-use mend_geometry::gcode::Program;
 use mend_geometry::kinematics::TableKinematics;
 use mend_geometry::math::Isometry3;
 use mend_geometry::TriMesh;
@@ -69,7 +68,7 @@ pub trait CellOps: Send + Sync + 'static {
         &self,
         job_id: i64,
         name: String,
-        program: Program,
+        program_text: String,
         kind: ProgramKind,
     ) -> BoxFuture<'_, Result<ProgramReport, HardwareError>>;
     /// Arc off first, then motion stopped.

@@ -510,11 +510,13 @@ async fn run_named_program(
         String::from_utf8(bytes).with_context(|| format!("{} is not UTF-8 text", record.name))?;
     let _ = settings;
     let config = mend_geometry::gcode::GcodeConfig::default();
-    let program = mend_geometry::gcode::parse_program(&text, &config)
+    // Vetted here so a bad program fails before anything moves; the cell
+    // parses it again from the machine's position when it runs.
+    mend_geometry::gcode::parse_program(&text, &config)
         .map_err(|e| anyhow!("{}: {e}", record.name))?;
     ctx.progress("program", 0.0);
     let name = format!("job-{}/{}", ctx.job_id, record.name);
-    cell.run_program(ctx.job_id, name, program, kind)
+    cell.run_program(ctx.job_id, name, text, kind)
         .await
         .with_context(|| format!("running {}", record.name))?;
     Ok(())

@@ -484,7 +484,12 @@ impl Cell {
         program_text: &str,
         kind: ProgramKind,
     ) -> Result<ProgramReport, CellError> {
-        let program = mend_geometry::gcode::parse_program(program_text, &self.inner.config.gcode)
+        // Interpreted from where the machine is, so the first move starts
+        // there (the motion drivers refuse a program that starts elsewhere).
+        let mut gcode = self.inner.config.gcode.clone();
+        let here = self.inner.motion.status().borrow().position;
+        gcode.start = mend_geometry::gcode::Position::new(here.x, here.y, here.z, here.a, here.b);
+        let program = mend_geometry::gcode::parse_program(program_text, &gcode)
             .map_err(|source| CellError::Program {
             name: name.to_owned(),
             source,

@@ -249,3 +249,4 @@ pub trait Scanner: Send + Sync {
     fn scan(&self, request: ScanRequest) -> BoxFuture<'_, Result<RawView, HardwareError>>;
 }
 pub mod publish;
+pub mod runtime;

@@ -79,6 +79,11 @@ impl SimPart {
         *guard = Arc::new(scene);
     }
 
+    /// Replaces the whole scene (a new part and its pose on the table).
+    pub fn set_scene(&self, scene: ScanScene) {
+        *self.0.write().unwrap_or_else(|e| e.into_inner()) = Arc::new(scene);
+    }
+
     /// Replaces the part by a closed mesh in the part's frame (the prepared
     /// or repaired part), keeping its pose.
     pub fn set_mesh(&self, mesh: TriMesh) -> Result<(), SynthError> {
