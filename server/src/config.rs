@@ -23,6 +23,8 @@ pub struct Settings {
     pub sampling: crate::scan_settings::SamplingSettings,
     pub align: crate::scan_settings::AlignSettings,
     pub damage: crate::scan_settings::DamageSettings,
+    /// Motion controller and machine limits (see `hardware/motion/settings.rs`).
+    pub motion: crate::hardware::motion::settings::MotionSettings,
 }
 
 impl Settings {

@@ -16,6 +16,9 @@
 //! - `scanner/`: the scanner shim client and the simulated shim.
 //! - `cell`: owns one of each, enforces the interlocks, publishes [`CellSnapshot`].
 
+pub mod motion;
+pub mod transport;
+
 use futures_util::future::BoxFuture;
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;

@@ -1,0 +1,111 @@
+//! Motion controllers (issue #7): the KFLOP and grbl drivers, their
+//! simulators, and what they share — turning a parsed program into runs of
+//! planned straight blocks separated by the events that must wait for the
+//! motion queue to drain (device M-codes, spindle, dwell, pause, end).
+//!
+//! Both drivers are generic over a byte [`Transport`](super::transport::Transport)
+//! opened by a connector they call again after a link loss, publish
+//! [`MotionStatus`] at `motion.status_hz`, and implement [`Motion`].
+
+pub mod grbl;
+pub mod grbl_sim;
+pub mod kflop;
+pub mod kflop_sim;
+pub mod plan;
+pub mod settings;
+pub mod sim;
+
+use std::time::Instant;
+
+use mend_geometry::gcode::{flatten_arcs, CanonicalMove, Event, Program};
+
+use super::{HardwareError, MotionStatus};
+use plan::Block;
+use settings::MotionSettings;
+
+/// One step of a program as a controller runs it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Step {
+    /// Straight blocks (arcs already flattened) that start and end at rest.
+    Run(Vec<Block>),
+    /// Anything but a move: runs after the motion before it has finished.
+    Sync(Event),
+}
+
+/// A program cut into steps, plus its canonical move count.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Prepared {
+    pub steps: Vec<Step>,
+    pub moves: u64,
+}
+
+/// Cuts `program` into runs of blocks and synchronising events.
+pub fn prepare(program: &Program, settings: &MotionSettings) -> Result<Prepared, HardwareError> {
+    let mut steps = Vec::new();
+    let mut pending: Vec<CanonicalMove> = Vec::new();
+    let mut moves = 0u64;
+    let flush = |pending: &mut Vec<CanonicalMove>, steps: &mut Vec<Step>| {
+        if pending.is_empty() {
+            return Ok(());
+        }
+        let flat = flatten_arcs(pending, settings.arc_tolerance_mm).map_err(|e| {
+            HardwareError::Device {
+                device: "motion",
+                detail: format!("cannot turn arcs into segments: {e}"),
+            }
+        })?;
+        let blocks: Vec<Block> = flat
+            .iter()
+            .filter_map(|m| Block::new(m.start, m.end, m.feed_mm_per_min, m.line, settings))
+            .collect();
+        pending.clear();
+        if !blocks.is_empty() {
+            steps.push(Step::Run(blocks));
+        }
+        Ok::<(), HardwareError>(())
+    };
+    for event in &program.events {
+        match event {
+            Event::Move(m) => {
+                moves += 1;
+                pending.push(*m);
+            }
+            // Coolant is not wired on this cell; it needs no stop.
+            Event::Coolant { .. } => {}
+            other => {
+                flush(&mut pending, &mut steps)?;
+                steps.push(Step::Sync(other.clone()));
+            }
+        }
+    }
+    flush(&mut pending, &mut steps)?;
+    Ok(Prepared { steps, moves })
+}
+
+/// How well the streamer kept the controller fed, for `mendcell bench`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct StreamStats {
+    /// When the controller started executing the last run.
+    pub exec_started: Option<Instant>,
+    /// When the last line of the last run was handed to the transport.
+    pub last_sent: Option<Instant>,
+    /// Controller lines sent.
+    pub lines_sent: u64,
+}
+
+pub(crate) fn not_connected(device: &'static str, detail: impl Into<String>) -> HardwareError {
+    HardwareError::NotConnected {
+        device,
+        detail: detail.into(),
+    }
+}
+
+/// The status a driver shows while it has no link.
+pub(crate) fn disconnected(previous: &MotionStatus) -> MotionStatus {
+    MotionStatus {
+        connected: false,
+        state: super::MotionState::Disconnected,
+        position: previous.position,
+        ..MotionStatus::default()
+    }
+}
