@@ -69,6 +69,9 @@ fn settings(time_scale: f64) -> MotionSettings {
     MotionSettings {
         time_scale,
         status_hz: 50.0,
+        // CI boxes are shared: a stall is not a lost link. Link loss by a
+        // closed pty is detected at once whatever this is.
+        link_timeout_ms: 1000,
         ..MotionSettings::default()
     }
 }

@@ -1,5 +1,6 @@
 //! The `mendcell` command line.
 
+pub mod bench;
 pub mod demo;
 pub mod gcode;
 pub mod inspect;
@@ -127,6 +128,11 @@ pub enum Command {
     /// simulated views/view_NN.ply (scanner frame), plan.json and truth.json
     /// (the part's pose, the damage and its missing volume).
     Synth(synth::SynthArgs),
+    /// Benchmarks: `bench stream --lines N --controller kflop|grbl`.
+    Bench {
+        #[command(subcommand)]
+        command: bench::BenchCommand,
+    },
     /// Start the simulated cell (motion controller, PTA bridge, scanner) as
     /// one process the daemon can connect to. (Not in this build yet: issue #7.)
     Sim,
@@ -256,6 +262,7 @@ pub fn main() -> ExitCode {
             repair::run_merge(&plan, &path, refine, &settings, &mut out),
         ),
         Command::Sim => not_built("sim", 7),
+        Command::Bench { command } => report("bench", bench::run(&command, &settings, &mut out)),
         Command::Synth(args) => report("synth", synth::run(&args, &mut out)),
         Command::Gcode { command } => gcode::run(&command, &mut out),
     }

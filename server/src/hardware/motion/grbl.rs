@@ -254,6 +254,7 @@ impl Inner {
         let mut last: Option<[f64; 5]> = None;
         let mut last_feed: Option<f64> = None;
         let mut first = true;
+        let mut last_rapid: Option<bool> = None;
         for block in blocks {
             self.check_run(abort_gen, link_gen)?;
             let end = [
@@ -265,21 +266,25 @@ impl Inner {
             ];
             let mut text = String::with_capacity(48);
             let _ = write!(text, "N{}G53", block.line.min(9_999_999));
-            text.push_str(if block.feed_per_min.is_some() {
-                "G1"
-            } else {
-                "G0"
-            });
+            // Motion mode is modal: name it only when it changes (fewer bytes
+            // per line is more lines in the 128-byte RX buffer).
+            let rapid = block.feed_per_min.is_none();
+            if last_rapid != Some(rapid) {
+                text.push_str(if rapid { "G0" } else { "G1" });
+                last_rapid = Some(rapid);
+            }
             for (i, letter) in ['X', 'Y', 'Z', 'A', 'B'].iter().enumerate() {
                 let changed = last.is_none_or(|l| (l[i] - end[i]).abs() > 5e-4);
                 // X Y Z always on the first line; A and B only when they move.
                 if changed && (i < 3 || last.is_some() || end[i] != 0.0) || (first && i < 3) {
-                    let _ = write!(text, "{letter}{:.3}", end[i]);
+                    text.push(*letter);
+                    push_number(&mut text, end[i]);
                 }
             }
             if let Some(f) = block.feed_per_min {
                 if last_feed != Some(f) {
-                    let _ = write!(text, "F{f:.1}");
+                    text.push('F');
+                    push_number(&mut text, f);
                     last_feed = Some(f);
                 }
             }
@@ -755,6 +760,24 @@ async fn serve<T: Transport>(
     }
 }
 
+/// Writes `v` with three decimals and no trailing zeros (`1.5`, `-0.25`, `3`).
+fn push_number(text: &mut String, v: f64) {
+    let start = text.len();
+    let _ = write!(text, "{v:.3}");
+    if text[start..].contains('.') {
+        while text.ends_with('0') {
+            text.pop();
+        }
+        if text.ends_with('.') {
+            text.pop();
+        }
+    }
+    if &text[start..] == "-0" {
+        text.truncate(start);
+        text.push('0');
+    }
+}
+
 struct Report {
     state: MotionState,
     position: AxesPosition,
@@ -826,6 +849,22 @@ fn parse_status(line: &str) -> Option<Report> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn numbers_are_short() {
+        for (v, want) in [
+            (1.5, "1.5"),
+            (-0.25, "-0.25"),
+            (3.0, "3"),
+            (-0.0001, "0"),
+            (12.3456, "12.346"),
+            (100.0, "100"),
+        ] {
+            let mut s = String::new();
+            push_number(&mut s, v);
+            assert_eq!(s, want);
+        }
+    }
 
     #[test]
     fn status_reports_parse_and_garbage_does_not() {

@@ -143,7 +143,7 @@ impl GrblModel {
         let free_blocks = self
             .settings
             .grbl_planner_blocks
-            .saturating_sub(self.planner.len());
+            .saturating_sub(self.buffered());
         let free_rx = self.settings.grbl_rx_buffer.saturating_sub(self.rx.len());
         format!(
             "<{state}|MPos:{:.3},{:.3},{:.3},{:.3},{:.3}|Bf:{free_blocks},{free_rx}|Ln:{line}|FS:{speed:.0},{:.0}>",
@@ -186,7 +186,7 @@ impl GrblModel {
     /// Parses and runs RX lines while the planner has room.
     fn pump(&mut self, out: &mut Vec<u8>) {
         loop {
-            if self.wait.is_some() || self.planner.len() >= self.settings.grbl_planner_blocks {
+            if self.wait.is_some() || self.buffered() >= self.settings.grbl_planner_blocks {
                 return;
             }
             let Some(end) = self.rx.iter().position(|&b| b == b'\n' || b == b'\r') else {
@@ -474,7 +474,8 @@ impl SimDevice for GrblModel {
             }
         }
         if was_moving {
-            self.stats.fill_trace.push((now, self.buffered()));
+            let executed = self.stats.executed;
+            self.stats.fill_trace.push((now, self.buffered(), executed));
         }
         if !self.moving() {
             self.carry = 0.0;

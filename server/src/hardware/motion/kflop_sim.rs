@@ -506,7 +506,8 @@ impl SimDevice for KflopModel {
         let dt = machine_dt * self.rate;
         if self.executing {
             self.advance_buffer(dt);
-            self.stats.fill_trace.push((now, self.buf.len()));
+            let executed = self.stats.executed;
+            self.stats.fill_trace.push((now, self.buf.len(), executed));
         }
         for n in 0..6 {
             if let Some(mut m) = self.indep[n] {

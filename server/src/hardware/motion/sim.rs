@@ -39,8 +39,9 @@ pub struct SimStats {
     /// Most buffered at once.
     pub max_fill: usize,
     pub capacity: usize,
-    /// (wall time, buffered segments) sampled every tick while moving.
-    pub fill_trace: Vec<(Instant, usize)>,
+    /// (wall time, buffered segments, segments executed) sampled every tick
+    /// while moving.
+    pub fill_trace: Vec<(Instant, usize, u64)>,
 }
 
 impl SimStats {
@@ -48,9 +49,21 @@ impl SimStats {
     pub fn min_fill_between(&self, from: Instant, to: Instant) -> Option<usize> {
         self.fill_trace
             .iter()
-            .filter(|(t, _)| *t >= from && *t <= to)
-            .map(|(_, f)| *f)
+            .filter(|(t, _, _)| *t >= from && *t <= to)
+            .map(|(_, f, _)| *f)
             .min()
+    }
+
+    /// Segments executed per second between `from` and `to` (wall times).
+    pub fn rate_between(&self, from: Instant, to: Instant) -> Option<f64> {
+        let mut inside = self
+            .fill_trace
+            .iter()
+            .filter(|(t, _, _)| *t >= from && *t <= to);
+        let (t0, _, e0) = inside.next()?;
+        let (t1, _, e1) = inside.last()?;
+        let dt = t1.duration_since(*t0).as_secs_f64();
+        (dt > 0.0).then(|| (e1 - e0) as f64 / dt)
     }
 }
 
@@ -184,8 +197,15 @@ async fn serve<D: SimDevice>(
             } => {
                 match read {
                     Ok(n) if n > 0 => {
+                        // Catch the clock up first: the controller runs
+                        // continuously, not in 1 ms steps.
+                        let now = Instant::now();
+                        let dt = now.duration_since(last).as_secs_f64();
+                        last = now;
+                        let mut device = lock(&device);
+                        device.tick(dt * time_scale, now, &mut out);
                         if !silent {
-                            lock(&device).on_input(&buf[..n], &mut out);
+                            device.on_input(&buf[..n], &mut out);
                         }
                     }
                     // EIO while no host has the slave open: wait a little.
