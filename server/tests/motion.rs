@@ -489,6 +489,44 @@ async fn grbl_jog_and_home() {
     jog_and_home(Controller::Grbl).await;
 }
 
+async fn refuses_a_program_that_starts_elsewhere(controller: Controller) {
+    let cell = start(controller, settings(5.0)).await;
+    cell.motion.jog('X', 3.0, 1200.0).await.expect("jog");
+    // Let a status report show the new position (grbl reports by polling).
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let program = long_program(); // interpreted from X0
+    let e = cell
+        .motion
+        .run_program(&program, &Recorder::default())
+        .await
+        .expect_err("refused");
+    assert!(e.to_string().contains("GcodeConfig::start"), "{e}");
+    assert!((cell.sim.position().x - 3.0).abs() < 1e-3, "it moved");
+    let from_here = parse_program(
+        "G21 G90 G1 F600 X4\n",
+        &GcodeConfig {
+            start: mend_geometry::gcode::Position::new(3.0, 0.0, 0.0, 0.0, 0.0),
+            ..GcodeConfig::default()
+        },
+    )
+    .expect("parses");
+    cell.motion
+        .run_program(&from_here, &Recorder::default())
+        .await
+        .expect("runs from where the machine is");
+    assert!((cell.sim.position().x - 4.0).abs() < 1e-3);
+}
+
+#[tokio::test]
+async fn kflop_refuses_a_program_that_starts_elsewhere() {
+    refuses_a_program_that_starts_elsewhere(Controller::Kflop).await;
+}
+
+#[tokio::test]
+async fn grbl_refuses_a_program_that_starts_elsewhere() {
+    refuses_a_program_that_starts_elsewhere(Controller::Grbl).await;
+}
+
 async fn publishes_status_at_10hz(controller: Controller) {
     let mut s = settings(1.0);
     s.status_hz = 10.0;

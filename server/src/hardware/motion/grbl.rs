@@ -26,7 +26,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 
 use super::plan::Block;
 use super::settings::MotionSettings;
-use super::{disconnected, not_connected, prepare, Step, StreamStats};
+use super::{check_start, disconnected, not_connected, prepare, Step, StreamStats};
 use crate::hardware::transport::{Connector, Transport};
 use crate::hardware::{
     ActionHandler, AxesPosition, DeviceAction, HardwareError, Motion, MotionState, MotionStatus,
@@ -215,6 +215,8 @@ impl Inner {
         let abort_gen = self.abort_gen.load(Ordering::SeqCst);
         let link_gen = self.shared.link_gen.load(Ordering::SeqCst);
         self.check_run(abort_gen, link_gen)?;
+        let here = self.shared.status.borrow().position;
+        check_start(DEVICE, &prepared, &here)?;
         *lock(&self.stats) = StreamStats::default();
         let mut lines_sent = 0u64;
         let gens = (abort_gen, link_gen);

@@ -36,7 +36,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 
 use super::plan::{plan, Block, Profile};
 use super::settings::MotionSettings;
-use super::{disconnected, not_connected, prepare, Step, StreamStats};
+use super::{check_start, disconnected, not_connected, prepare, Step, StreamStats};
 use crate::hardware::transport::{Connector, Transport};
 use crate::hardware::{
     ActionHandler, AxesPosition, DeviceAction, HardwareError, Motion, MotionState, MotionStatus,
@@ -405,6 +405,7 @@ impl Inner {
         let abort_gen = self.abort_gen.load(Ordering::SeqCst);
         let link_gen = self.shared.link_gen.load(Ordering::SeqCst);
         self.check_run(abort_gen, link_gen)?;
+        check_start(DEVICE, &prepared, &self.current_position().await?)?;
         *lock(&self.stats) = StreamStats::default();
         *lock(&self.fault) = None;
         self.set_mode(Mode::Program);

@@ -82,6 +82,39 @@ pub fn prepare(program: &Program, settings: &MotionSettings) -> Result<Prepared,
     Ok(Prepared { steps, moves })
 }
 
+/// The program's first move must start where the machine is: a program
+/// parsed for another start point would make the controller jump (KFLOP
+/// segments carry their start) or cut in the wrong place.
+pub(crate) fn check_start(
+    device: &'static str,
+    prepared: &Prepared,
+    machine: &super::AxesPosition,
+) -> Result<(), HardwareError> {
+    let Some(first) = prepared.steps.iter().find_map(|s| match s {
+        Step::Run(blocks) => blocks.first(),
+        Step::Sync(_) => None,
+    }) else {
+        return Ok(());
+    };
+    let p = first.start;
+    let off = (p.x - machine.x)
+        .abs()
+        .max((p.y - machine.y).abs())
+        .max((p.z - machine.z).abs())
+        .max((p.a - machine.a).abs())
+        .max((p.b - machine.b).abs());
+    if off > 0.01 {
+        return Err(HardwareError::Device {
+            device,
+            detail: format!(
+                "the program starts at X{:.3} Y{:.3} Z{:.3} A{:.3} B{:.3} but the machine is at                  X{:.3} Y{:.3} Z{:.3} A{:.3} B{:.3}: interpret it with the machine position as                  its start (GcodeConfig::start)",
+                p.x, p.y, p.z, p.a, p.b, machine.x, machine.y, machine.z, machine.a, machine.b
+            ),
+        });
+    }
+    Ok(())
+}
+
 /// How well the streamer kept the controller fed, for `mendcell bench`.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct StreamStats {

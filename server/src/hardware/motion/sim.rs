@@ -61,7 +61,7 @@ impl SimStats {
             .iter()
             .filter(|(t, _, _)| *t >= from && *t <= to);
         let (t0, _, e0) = inside.next()?;
-        let (t1, _, e1) = inside.last()?;
+        let (t1, _, e1) = inside.next_back()?;
         let dt = t1.duration_since(*t0).as_secs_f64();
         (dt > 0.0).then(|| (e1 - e0) as f64 / dt)
     }
