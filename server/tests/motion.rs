@@ -183,7 +183,14 @@ async fn streams_a_shared_program(controller: Controller) {
     let program = parse_program(&text, &GcodeConfig::default()).expect("parses");
     let moves = program.moves().count() as u64;
     let last = *program.moves().last().expect("has moves");
-    let cell = start(controller, settings(scale_for(&program, 1.5))).await;
+    // A small KFLOP buffer and a long look-ahead: segment count, not time,
+    // limits the buffer, so flow control is exercised on every segment.
+    let s = MotionSettings {
+        kflop_buffer_segments: 32,
+        kflop_lookahead_s: 30.0,
+        ..settings(scale_for(&program, 1.5))
+    };
+    let cell = start(controller, s).await;
     let recorder = Recorder::default();
     let report = tokio::time::timeout(
         Duration::from_secs(60),
@@ -212,7 +219,13 @@ async fn streams_a_shared_program(controller: Controller) {
         "{} executed < {nonzero}",
         stats.executed
     );
-    assert!(stats.max_fill <= stats.capacity);
+    // Filled to the brim, never past it.
+    assert!(
+        stats.max_fill <= stats.capacity && stats.max_fill + 2 >= stats.capacity,
+        "max fill {} of {}",
+        stats.max_fill,
+        stats.capacity
+    );
     assert!(report.lines_sent >= nonzero);
 }
 
