@@ -414,6 +414,10 @@ async fn grbl_unplugged_link_fails_the_program_within_300ms_and_reconnects() {
 }
 
 async fn fault_mid_program(controller: Controller, fault: Fault) -> HardwareError {
+    fault_mid_program_on(controller, fault).await.1
+}
+
+async fn fault_mid_program_on(controller: Controller, fault: Fault) -> (Cell, HardwareError) {
     let cell = start(controller, settings(2.0)).await;
     let program = Arc::new(long_program());
     let motion = cell.motion.clone();
@@ -429,18 +433,46 @@ async fn fault_mid_program(controller: Controller, fault: Fault) -> HardwareErro
         .await
         .expect("run ends")
         .expect("joins");
-    result.expect_err("the fault fails the program")
+    (cell, result.expect_err("the fault fails the program"))
+}
+
+/// After an alarm the machine refuses programs until it is homed.
+async fn alarm_then_home(controller: Controller) -> HardwareError {
+    let (cell, e) = fault_mid_program_on(controller, Fault::Alarm).await;
+    let mut status = cell.motion.status();
+    wait_until(Duration::from_secs(1), || {
+        status.borrow_and_update().state == MotionState::Alarm
+    })
+    .await;
+    let refused = cell
+        .motion
+        .run_program(&long_program(), &Recorder::default())
+        .await;
+    assert!(
+        matches!(refused, Err(HardwareError::Alarm(_))),
+        "{refused:?}"
+    );
+    cell.motion.home().await.expect("homing clears the alarm");
+    wait_until(Duration::from_secs(1), || {
+        status.borrow_and_update().state == MotionState::Idle
+    })
+    .await;
+    cell.motion
+        .run_program(&long_program(), &Recorder::default())
+        .await
+        .expect("runs after homing");
+    e
 }
 
 #[tokio::test]
 async fn kflop_alarm_fails_the_program() {
-    let e = fault_mid_program(Controller::Kflop, Fault::Alarm).await;
+    let e = alarm_then_home(Controller::Kflop).await;
     assert!(matches!(e, HardwareError::Alarm(_)), "{e:?}");
 }
 
 #[tokio::test]
 async fn grbl_alarm_fails_the_program() {
-    let e = fault_mid_program(Controller::Grbl, Fault::Alarm).await;
+    let e = alarm_then_home(Controller::Grbl).await;
     assert!(
         matches!(&e, HardwareError::Alarm(t) if t.contains("ALARM:1")),
         "{e:?}"

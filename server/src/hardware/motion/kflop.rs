@@ -177,6 +177,17 @@ impl Inner {
         *lock(&self.mode) = mode;
     }
 
+    /// Abort and link checks only (homing runs from an alarm).
+    fn check_link(&self, abort_gen: u64, link_gen: u64) -> Result<(), HardwareError> {
+        if self.abort_gen.load(Ordering::SeqCst) != abort_gen {
+            return Err(HardwareError::Aborted);
+        }
+        if self.shared.link_gen.load(Ordering::SeqCst) != link_gen || !self.connected() {
+            return Err(not_connected(DEVICE, "link lost"));
+        }
+        Ok(())
+    }
+
     fn check_run(&self, abort_gen: u64, link_gen: u64) -> Result<(), HardwareError> {
         if self.abort_gen.load(Ordering::SeqCst) != abort_gen {
             return Err(HardwareError::Aborted);
@@ -572,13 +583,18 @@ impl Inner {
         let _guard = self.run_lock.lock().await;
         let abort_gen = self.abort_gen.load(Ordering::SeqCst);
         let link_gen = self.shared.link_gen.load(Ordering::SeqCst);
-        self.check_run(abort_gen, link_gen)?;
+        self.check_link(abort_gen, link_gen)?;
         let thread = self.settings().kflop_home_thread;
         self.set_mode(Mode::Homing);
         let result = async {
+            // Homing is how an operator recovers from a disabled axis:
+            // enable the axes (Cmd.htm EnableAxisN), then run the program.
+            for n in 0..5 {
+                self.cmd(&format!("EnableAxis{n}")).await?;
+            }
             self.cmd(&format!("Execute{thread}")).await?;
             loop {
-                self.check_run(abort_gen, link_gen)?;
+                self.check_link(abort_gen, link_gen)?;
                 if self.number(&format!("CheckThread{thread}")).await? < 1.0 {
                     return Ok(());
                 }
