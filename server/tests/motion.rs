@@ -616,3 +616,32 @@ async fn kflop_publishes_status_at_10hz() {
 async fn grbl_publishes_status_at_10hz() {
     publishes_status_at_10hz(Controller::Grbl).await;
 }
+
+#[tokio::test]
+async fn the_default_settings_give_a_simulated_kflop_that_moves() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let s = MotionSettings {
+        time_scale: 5.0,
+        ..MotionSettings::default()
+    };
+    let setup = mendcell::hardware::motion::from_settings(&s, dir.path()).expect("setup");
+    assert!(matches!(
+        setup.sim,
+        Some(mendcell::hardware::motion::SimController::Kflop(_))
+    ));
+    wait_connected(&*setup.motion, true, Duration::from_secs(5)).await;
+    setup.motion.jog('Z', -2.0, 600.0).await.expect("jog");
+    let Some(mendcell::hardware::motion::SimController::Kflop(sim)) = &setup.sim else {
+        unreachable!()
+    };
+    assert!((sim.position().z + 2.0).abs() < 1e-3);
+    let bad = MotionSettings {
+        kind: mendcell::hardware::motion::settings::MotionKind::Kflop,
+        device: "tcp:nohost".to_owned(),
+        ..MotionSettings::default()
+    };
+    let e = mendcell::hardware::motion::from_settings(&bad, dir.path())
+        .err()
+        .expect("bad device refused");
+    assert!(e.to_string().contains("tcp:HOST:PORT"), "{e}");
+}

@@ -142,3 +142,73 @@ pub(crate) fn disconnected(previous: &MotionStatus) -> MotionStatus {
         ..MotionStatus::default()
     }
 }
+
+/// A simulator started for `kind = "sim"`; keep it alive as long as the driver.
+pub enum SimController {
+    Kflop(kflop_sim::KflopSim),
+    Grbl(grbl_sim::GrblSim),
+}
+
+/// The motion controller config.toml describes, and its simulator when
+/// `kind = "sim"`.
+pub struct MotionSetup {
+    pub motion: std::sync::Arc<dyn super::Motion>,
+    pub sim: Option<SimController>,
+}
+
+/// Builds the motion controller from `[motion]`: a driver for the real
+/// device, or a simulator on a pty (linked at `run_dir/motion-sim`) with the
+/// driver opening it like a serial port. Needs a tokio runtime.
+pub fn from_settings(
+    settings: &MotionSettings,
+    run_dir: &std::path::Path,
+) -> Result<MotionSetup, HardwareError> {
+    use super::transport::Endpoint;
+    use settings::{Controller, MotionKind};
+    let device_error = |detail: String| HardwareError::Device {
+        device: "motion",
+        detail,
+    };
+    let (controller, endpoint, sim) = match settings.kind {
+        MotionKind::Kflop | MotionKind::Grbl => {
+            let endpoint = Endpoint::parse(&settings.device, settings.baud)
+                .map_err(|e| device_error(format!("motion.{e}")))?;
+            let controller = if settings.kind == MotionKind::Kflop {
+                Controller::Kflop
+            } else {
+                Controller::Grbl
+            };
+            (controller, endpoint, None)
+        }
+        MotionKind::Sim => {
+            let link = run_dir.join("motion-sim");
+            let sim = match settings.sim_protocol {
+                Controller::Kflop => kflop_sim::start(settings, &link).map(SimController::Kflop),
+                Controller::Grbl => grbl_sim::start(settings, &link).map(SimController::Grbl),
+            }
+            .map_err(|e| {
+                device_error(format!(
+                    "cannot start the motion simulator at {}: {e}",
+                    link.display()
+                ))
+            })?;
+            (
+                settings.sim_protocol,
+                Endpoint::Serial {
+                    path: link,
+                    baud: settings.baud,
+                },
+                Some(sim),
+            )
+        }
+    };
+    let motion: std::sync::Arc<dyn super::Motion> = match controller {
+        Controller::Kflop => {
+            std::sync::Arc::new(kflop::Kflop::spawn(settings.clone(), endpoint.connector())?)
+        }
+        Controller::Grbl => {
+            std::sync::Arc::new(grbl::Grbl::spawn(settings.clone(), endpoint.connector())?)
+        }
+    };
+    Ok(MotionSetup { motion, sim })
+}
