@@ -257,6 +257,7 @@ impl Inner {
         let mut last_feed: Option<f64> = None;
         let mut first = true;
         let mut last_rapid: Option<bool> = None;
+        let mut since_number = usize::MAX;
         for block in blocks {
             self.check_run(abort_gen, link_gen)?;
             let end = [
@@ -267,7 +268,16 @@ impl Inner {
                 block.end.b,
             ];
             let mut text = String::with_capacity(48);
-            let _ = write!(text, "N{}G53", block.line.min(9_999_999));
+            // A line number (for `Ln:`, the line in execution) on every
+            // line would cost ~7 of the RX buffer's 128 bytes per line; on
+            // blocks shorter than 20 ms one in ten is enough for the
+            // dashboard (the last number seen is kept).
+            if since_number >= 10 || block.length / block.v_max >= 0.02 {
+                let _ = write!(text, "N{}", block.line.min(9_999_999));
+                since_number = 0;
+            }
+            since_number += 1;
+            text.push_str("G53");
             // Motion mode is modal: name it only when it changes (fewer bytes
             // per line is more lines in the 128-byte RX buffer).
             let rapid = block.feed_per_min.is_none();
@@ -568,6 +578,11 @@ async fn serve<T: Transport>(
     poll.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut status_asked: Option<Instant> = None;
     let mut online = false;
+    // After a reset (ours, or the one we send on an alarm) stale `ok` /
+    // `error:N` for bytes already on the wire may still come: nothing is
+    // sent and no ack is matched until grbl's banner says the RX buffer is
+    // empty again.
+    let mut resync = false;
     let started = Instant::now();
     let fail_all = |queue: &mut VecDeque<(String, Ack)>,
                     inflight: &mut VecDeque<(usize, Ack)>,
@@ -586,7 +601,7 @@ async fn serve<T: Transport>(
     status_asked = status_asked.or(Some(Instant::now()));
     loop {
         // Character counting: send what fits in the RX buffer.
-        if online {
+        if online && !resync {
             out.clear();
             while let Some((text, _)) = queue.front() {
                 let len = text.len() + 1;
@@ -644,6 +659,9 @@ async fn serve<T: Transport>(
                     let line = String::from_utf8_lossy(&partial).trim().to_owned();
                     partial.clear();
                     if line == "ok" || line.starts_with("error:") {
+                        if resync {
+                            continue;
+                        }
                         let Some((len, ack)) = inflight.pop_front() else {
                             tracing::warn!("grbl sent {line:?} with no line outstanding");
                             continue;
@@ -678,7 +696,7 @@ async fn serve<T: Transport>(
                                     if let Some(free) = report.planner_free {
                                         s.buffer_fill = (1.0 - free as f64 / capacity).clamp(0.0, 1.0);
                                     }
-                                    if report.line.is_some() && s.state == MotionState::Running {
+                                    if report.line.is_some_and(|l| l > 0) && s.state == MotionState::Running {
                                         s.program_line = report.line;
                                     }
                                     if report.state != MotionState::Alarm {
@@ -700,12 +718,20 @@ async fn serve<T: Transport>(
                             s.state = MotionState::Alarm;
                             s.alarm = Some(text.clone());
                         });
-                        // grbl resets itself on an alarm: what was buffered is gone.
+                        // Everything buffered fails; a soft reset flushes what
+                        // grbl still holds (it stays in alarm until homed).
                         inflight_bytes = 0;
                         fail_all(&mut queue, &mut inflight, HardwareError::Alarm(text));
+                        resync = true;
+                        if let Err(e) = wr.write_all(&[0x18]).await {
+                            let why = format!("write failed: {e}");
+                            fail_all(&mut queue, &mut inflight, not_connected(DEVICE, why.clone()));
+                            return Some(why);
+                        }
                     } else if line.starts_with("Grbl ") {
                         // Banner after a reset: the RX buffer was flushed.
                         inflight_bytes = 0;
+                        resync = false;
                         fail_all(&mut queue, &mut inflight, HardwareError::Aborted);
                     } else if line.starts_with('[') {
                         tracing::info!("grbl: {line}");
@@ -730,6 +756,7 @@ async fn serve<T: Transport>(
                     if byte == 0x18 {
                         // A reset flushes grbl's buffers: nothing sent will be acked.
                         inflight_bytes = 0;
+                        resync = true;
                         fail_all(&mut queue, &mut inflight, HardwareError::Aborted);
                     }
                     if let Err(e) = wr.write_all(&[byte]).await {

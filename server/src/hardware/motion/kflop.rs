@@ -278,7 +278,7 @@ impl Inner {
                         continue;
                     }
                     let before = unfinished.len();
-                    done_t = self.exec_time().await?;
+                    done_t = self.exec_time_restart(true).await?;
                     finish(&mut unfinished, done_t);
                     self.publish_progress(&unfinished, capacity);
                     if unfinished.len() == before {
@@ -324,7 +324,7 @@ impl Inner {
             if self.buffer_done().await? {
                 break;
             }
-            done_t = self.exec_time().await?;
+            done_t = self.exec_time_restart(true).await?;
             finish(&mut unfinished, done_t);
             self.publish_progress(&unfinished, capacity);
             tokio::time::sleep(Duration::from_millis(2)).await;
@@ -343,8 +343,21 @@ impl Inner {
 
     /// Seconds of finished segments; `ExecTime` is negative when the buffer
     /// ran dry (Cmd.htm), which only the magnitude matters for here.
-    async fn exec_time(&self) -> Result<f64, HardwareError> {
-        Ok(self.number("ExecTime").await?.abs())
+    /// Seconds of finished segments. `ExecTime` is negative when the buffer
+    /// ran dry and halted (Cmd.htm): the host fell behind. The motion has
+    /// then stopped abruptly; it is counted, logged, and restarted with
+    /// `ExecBuf` so the program is not left hanging.
+    async fn exec_time_restart(&self, pending: bool) -> Result<f64, HardwareError> {
+        let t = self.number("ExecTime").await?;
+        if t < 0.0 && pending {
+            tracing::warn!(
+                "KFLOP coordinated-motion buffer starved at {:.3} s; restarting",
+                -t
+            );
+            lock(&self.stats).starved += 1;
+            self.cmd("ExecBuf").await?;
+        }
+        Ok(t.abs())
     }
 
     fn publish_progress(&self, unfinished: &VecDeque<(f64, usize)>, capacity: usize) {

@@ -124,6 +124,8 @@ pub struct StreamStats {
     pub last_sent: Option<Instant>,
     /// Controller lines sent.
     pub lines_sent: u64,
+    /// Times the controller's buffer ran dry mid-run (KFLOP `ExecTime` < 0).
+    pub starved: u64,
 }
 
 pub(crate) fn not_connected(device: &'static str, detail: impl Into<String>) -> HardwareError {
