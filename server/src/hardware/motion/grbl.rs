@@ -730,9 +730,10 @@ async fn serve<T: Transport>(
                         }
                     } else if line.starts_with("Grbl ") {
                         // Banner after a reset: the RX buffer was flushed.
+                        // Lines queued meanwhile were never sent: they go now.
                         inflight_bytes = 0;
                         resync = false;
-                        fail_all(&mut queue, &mut inflight, HardwareError::Aborted);
+                        fail_all(&mut VecDeque::new(), &mut inflight, HardwareError::Aborted);
                     } else if line.starts_with('[') {
                         tracing::info!("grbl: {line}");
                     } else {
