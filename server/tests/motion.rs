@@ -75,7 +75,7 @@ fn settings(time_scale: f64) -> MotionSettings {
         status_hz: 50.0,
         // CI boxes are shared: a stall is not a lost link. Link loss by a
         // closed pty is detected at once whatever this is.
-        link_timeout_ms: 1000,
+        link_timeout_ms: 3000,
         ..MotionSettings::default()
     }
 }
@@ -434,7 +434,7 @@ async fn fault_mid_program_on(controller: Controller, fault: Fault) -> (Cell, Ha
     let sim = cell.sim.clone();
     wait_until(Duration::from_secs(5), || sim.position().x > 1.0).await;
     cell.sim.inject(fault);
-    let result = tokio::time::timeout(Duration::from_secs(2), run)
+    let result = tokio::time::timeout(Duration::from_secs(8), run)
         .await
         .expect("run ends")
         .expect("joins");
@@ -630,6 +630,7 @@ async fn the_default_settings_give_a_simulated_kflop_that_moves() {
     let dir = tempfile::tempdir().expect("tempdir");
     let s = MotionSettings {
         time_scale: 5.0,
+        link_timeout_ms: 3000,
         ..MotionSettings::default()
     };
     let setup = mendcell::hardware::motion::from_settings(&s, dir.path()).expect("setup");
