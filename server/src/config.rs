@@ -31,6 +31,8 @@ pub struct Settings {
     pub cell: crate::hardware::cell::CellSettings,
     /// The simulated world behind `kind = "sim"` devices.
     pub sim: crate::hardware::runtime::SimSettings,
+    /// Motion controller and machine limits (see `hardware/motion/settings.rs`).
+    pub motion: crate::hardware::motion::settings::MotionSettings,
 }
 
 impl Settings {

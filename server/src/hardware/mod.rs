@@ -19,6 +19,8 @@
 pub mod cell;
 pub mod scanner;
 pub mod torch;
+pub mod motion;
+pub mod transport;
 
 use futures_util::future::BoxFuture;
 use serde::{Deserialize, Serialize};
