@@ -66,7 +66,9 @@ impl Application {
             path: data_dir.clone(),
             source,
         })?;
-        let store = Store::open(&settings.database.url, &data_dir).await?;
+        let store = Store::open(&settings.database.url, &data_dir)
+            .await?
+            .with_cell(&settings.fleet.cell_id);
         let artifacts = ArtifactStore::open(&data_dir)?;
         let (events, _) = broadcast::channel(EVENT_CAPACITY);
         let runner = Runner::new(store, artifacts, executor, events.clone());
@@ -88,6 +90,12 @@ impl Application {
         let max_upload_bytes =
             usize::try_from(settings.server.max_upload_mb.saturating_mul(1 << 20))
                 .unwrap_or(usize::MAX);
+        let plant = crate::plant::Plant::start(
+            &settings,
+            runner.store().clone(),
+            &events,
+            stopping.clone(),
+        );
         let state = AppState {
             runner,
             events,
@@ -95,6 +103,7 @@ impl Application {
             weld_tolerance_mm: settings.io.stl_weld_tolerance_mm,
             max_upload_bytes,
             cors_origins: Arc::new(settings.server.cors_origins.clone()),
+            plant,
         };
         Ok(Application {
             listener,
@@ -140,12 +149,16 @@ impl Application {
         } = self;
         let runner = state.runner.clone();
         let router = http::router(state);
-        let result = axum::serve(listener, router)
-            .with_graceful_shutdown(async move {
-                shutdown.await;
-                let _ = stop.send(true);
-            })
-            .await;
+        // The peer address decides who reads /metrics and /mtconnect without a token.
+        let result = axum::serve(
+            listener,
+            router.into_make_service_with_connect_info::<SocketAddr>(),
+        )
+        .with_graceful_shutdown(async move {
+            shutdown.await;
+            let _ = stop.send(true);
+        })
+        .await;
         runner.shutdown().await;
         runner.store().close().await;
         result.map_err(ServeError::Serve)

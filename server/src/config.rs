@@ -23,6 +23,10 @@ pub struct Settings {
     pub sampling: crate::scan_settings::SamplingSettings,
     pub align: crate::scan_settings::AlignSettings,
     pub damage: crate::scan_settings::DamageSettings,
+    pub mtconnect: crate::plant_settings::MtconnectSettings,
+    pub webhooks: crate::plant_settings::WebhookSettings,
+    pub metrics: crate::plant_settings::MetricsSettings,
+    pub fleet: crate::plant_settings::FleetSettings,
 }
 
 impl Settings {
@@ -176,6 +180,7 @@ impl Settings {
                 expected: "0 to 0.1 mm (larger merges real features of a part)",
             });
         }
+        crate::plant_settings::validate(&self.mtconnect, &self.webhooks, &self.fleet, path)?;
         Ok(())
     }
 }

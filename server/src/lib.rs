@@ -12,8 +12,11 @@ pub mod events;
 pub mod hardware;
 pub mod http;
 pub mod jobs;
+pub mod plant;
+pub mod plant_settings;
 pub mod scan_plan;
 pub mod scan_settings;
 pub mod store;
+pub mod webhooks;
 
 pub use config::Settings;

@@ -28,6 +28,25 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
         .context("cannot start the async runtime")
 }
 
+/// Logs to stderr: for people on a terminal, one JSON object per line
+/// otherwise (journald, a log shipper), with the span fields, so a plant's
+/// log pipeline can index job ids and devices without parsing prose.
+fn init_logging() {
+    use std::io::IsTerminal;
+    let builder = tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_target(false);
+    let _ = if std::io::stderr().is_terminal() {
+        builder.try_init()
+    } else {
+        builder
+            .json()
+            .flatten_event(true)
+            .with_current_span(true)
+            .try_init()
+    };
+}
+
 /// Runs the daemon until Ctrl-C or SIGTERM.
 pub fn serve(
     mut settings: Settings,
@@ -36,10 +55,7 @@ pub fn serve(
     out: &mut dyn Write,
 ) -> anyhow::Result<()> {
     apply_overrides(&mut settings, bind, data_dir);
-    let _ = tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .try_init();
+    init_logging();
     runtime()?.block_on(async {
         let app = Application::build(settings, Arc::new(NotBuiltExecutor))
             .await

@@ -64,7 +64,11 @@ pub async fn events(
     // Subscribe before the upgrade so nothing after the acknowledgement is missed.
     let rx = state.events.subscribe();
     let stopping = state.stopping.clone();
-    Ok(ws.on_upgrade(move |socket| feed(socket, topics, rx, stopping)))
+    let counted = state.plant.metrics.ws_client();
+    Ok(ws.on_upgrade(move |socket| async move {
+        let _counted = counted;
+        feed(socket, topics, rx, stopping).await
+    }))
 }
 
 fn parse_topics<'a>(topics: impl Iterator<Item = &'a str>) -> Result<BTreeSet<String>, String> {

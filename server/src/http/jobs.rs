@@ -43,7 +43,7 @@ fn parse_id(raw: &str, what: &str) -> Result<i64, ApiError> {
         .map_err(|_| ApiError::not_found(format!("no {what} with id `{raw}`")))
 }
 
-async fn detail(state: &AppState, id: i64) -> Result<JobDetail, ApiError> {
+pub(super) async fn detail(state: &AppState, id: i64) -> Result<JobDetail, ApiError> {
     let store = state.runner.store();
     let job = store
         .job(id)
@@ -72,9 +72,12 @@ fn multipart_error(e: axum::extract::multipart::MultipartError) -> ApiError {
 
 /// Creates a job from an uploaded nominal STL and parameters.
 #[utoipa::path(post, path = "/api/v1/jobs", tag = "jobs",
+    params(("Idempotency-Key" = Option<String>, Header,
+        description = "1 to 255 visible ASCII characters: a retry with the same key gets the same job, never a second one")),
     request_body(content = CreateJobForm, content_type = "multipart/form-data"),
     responses(
         (status = 201, description = "created", body = JobDetail),
+        (status = 200, description = "the job an earlier request with this Idempotency-Key created", body = JobDetail),
         (status = 400, description = "not a multipart upload", body = ErrorBody),
         (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
         (status = 413, description = "larger than server.max_upload_mb", body = ErrorBody),
@@ -82,9 +85,11 @@ fn multipart_error(e: axum::extract::multipart::MultipartError) -> ApiError {
 pub async fn create_job(
     State(state): State<AppState>,
     caller: Caller,
+    headers: axum::http::HeaderMap,
     multipart: Result<Multipart, MultipartRejection>,
 ) -> Result<(StatusCode, Json<JobDetail>), ApiError> {
     caller.require(Role::Operator)?;
+    let idempotency_key = super::idempotency::key(&headers)?;
     let mut multipart = multipart.map_err(|e| {
         ApiError::bad_request(format!(
             "{}; send multipart/form-data with a `nominal` file and a `parameters` JSON field",
@@ -148,6 +153,10 @@ pub async fn create_job(
         .put_async("nominal".into(), "nominal.stl".into(), bytes)
         .await
         .map_err(|e| ApiError::internal(&e))?;
+    if let Some(key) = idempotency_key {
+        return super::idempotency::create(&state, &caller, &key, &name, &parameters, &nominal)
+            .await;
+    }
     let (job, _) = runner
         .store()
         .create_job(&name, &parameters, &caller.who, &nominal)

@@ -6,13 +6,19 @@
 mod auth;
 mod error;
 mod events;
+mod fleet;
+mod idempotency;
 mod jobs;
+pub mod metrics;
+pub mod mtconnect;
 pub mod openapi;
+mod report;
+mod webhooks;
 
 use std::sync::Arc;
 
 use axum::extract::DefaultBodyLimit;
-use axum::routing::{get, post, MethodRouter};
+use axum::routing::{delete, get, post, MethodRouter};
 use axum::{Json, Router};
 use tokio::sync::{broadcast, watch};
 
@@ -33,6 +39,8 @@ pub struct AppState {
     pub weld_tolerance_mm: f64,
     pub max_upload_bytes: usize,
     pub cors_origins: Arc<Vec<String>>,
+    /// MTConnect agent, metrics, webhooks (issue #9).
+    pub plant: crate::plant::Plant,
 }
 
 /// Every route: method, path, handler. The router is built from this table
@@ -54,6 +62,26 @@ fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
         ("GET", "/api/v1/cell/status", get(jobs::cell_status)),
         ("POST", "/api/v1/cell/estop", post(jobs::estop)),
         ("GET", "/api/v1/events", get(events::events)),
+        ("GET", "/api/v1/jobs/{id}/report", get(report::job_report)),
+        ("GET", "/api/v1/webhooks", get(webhooks::list_webhooks)),
+        ("POST", "/api/v1/webhooks", post(webhooks::create_webhook)),
+        (
+            "DELETE",
+            "/api/v1/webhooks/{id}",
+            delete(webhooks::delete_webhook),
+        ),
+        (
+            "GET",
+            "/api/v1/webhooks/{id}/deliveries",
+            get(webhooks::list_deliveries),
+        ),
+        ("GET", "/api/v1/fleet/jobs", get(fleet::fleet_jobs)),
+        ("GET", "/metrics", get(metrics::metrics)),
+        ("GET", "/mtconnect", get(mtconnect::root)),
+        ("GET", "/mtconnect/probe", get(mtconnect::probe)),
+        ("GET", "/mtconnect/current", get(mtconnect::current)),
+        ("GET", "/mtconnect/sample", get(mtconnect::sample)),
+        ("GET", "/mtconnect/assets", get(mtconnect::assets)),
     ]
 }
 

@@ -3,7 +3,7 @@
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use super::{auth, events, jobs};
+use super::{auth, events, fleet, jobs, metrics, mtconnect, report, webhooks};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -20,6 +20,18 @@ use super::{auth, events, jobs};
         jobs::cell_status,
         jobs::estop,
         events::events,
+        report::job_report,
+        webhooks::create_webhook,
+        webhooks::list_webhooks,
+        webhooks::delete_webhook,
+        webhooks::list_deliveries,
+        fleet::fleet_jobs,
+        metrics::metrics,
+        mtconnect::root,
+        mtconnect::probe,
+        mtconnect::current,
+        mtconnect::sample,
+        mtconnect::assets,
     ),
     components(schemas(crate::events::CellEvent, crate::auth::Role)),
     modifiers(&Security),

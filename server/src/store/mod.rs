@@ -19,6 +19,8 @@ use tokio::sync::Mutex;
 
 use crate::jobs::state::{ArtifactRef, State};
 
+pub mod plant;
+
 /// Why the store failed. The message says what to check.
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
@@ -69,6 +71,9 @@ pub struct JobRecord {
     pub created_by: String,
     /// RFC 3339, UTC.
     pub created_at: String,
+    /// The cell that owns the job (`fleet.cell_id`; several cells may share
+    /// one PostgreSQL database).
+    pub cell_id: String,
 }
 
 /// One persisted transition.
@@ -157,16 +162,30 @@ impl MigrationSource<'static> for Embedded {
     }
 }
 
-const SQLITE_MIGRATIONS: Embedded = Embedded(&[(
-    1,
-    "jobs",
-    include_str!("../../../migrations/sqlite/0001_jobs.sql"),
-)]);
-const POSTGRES_MIGRATIONS: Embedded = Embedded(&[(
-    1,
-    "jobs",
-    include_str!("../../../migrations/postgres/0001_jobs.sql"),
-)]);
+const SQLITE_MIGRATIONS: Embedded = Embedded(&[
+    (
+        1,
+        "jobs",
+        include_str!("../../../migrations/sqlite/0001_jobs.sql"),
+    ),
+    (
+        2,
+        "plant",
+        include_str!("../../../migrations/sqlite/0002_plant.sql"),
+    ),
+]);
+const POSTGRES_MIGRATIONS: Embedded = Embedded(&[
+    (
+        1,
+        "jobs",
+        include_str!("../../../migrations/postgres/0001_jobs.sql"),
+    ),
+    (
+        2,
+        "plant",
+        include_str!("../../../migrations/postgres/0002_plant.sql"),
+    ),
+]);
 
 /// The database. Cheap to clone.
 #[derive(Clone, Debug)]
@@ -175,9 +194,12 @@ pub struct Store {
     /// Writes are serialised in-process: SQLite allows one writer, and a
     /// transition's "read current state, insert" must not interleave.
     write: Arc<Mutex<()>>,
+    /// This daemon's cell: jobs of other cells in a shared database are
+    /// neither read nor written (only listed, by `fleet_jobs`).
+    cell: Arc<str>,
 }
 
-const JOB_COLUMNS: &str = "j.id, j.name, j.parameters, j.created_by, j.created_at, \
+const JOB_COLUMNS: &str = "j.id, j.name, j.parameters, j.created_by, j.created_at, j.cell_id, \
      (SELECT t.to_state FROM transitions t WHERE t.job_id = j.id ORDER BY t.id DESC LIMIT 1) AS state";
 
 impl Store {
@@ -227,7 +249,19 @@ impl Store {
         Ok(Store {
             pool,
             write: Arc::new(Mutex::new(())),
+            cell: Arc::from(""),
         })
+    }
+
+    /// The same database, seen as cell `cell_id` (`fleet.cell_id`).
+    pub fn with_cell(mut self, cell_id: &str) -> Store {
+        self.cell = Arc::from(cell_id);
+        self
+    }
+
+    /// This store's cell id.
+    pub fn cell_id(&self) -> &str {
+        &self.cell
     }
 
     /// Reads a SQLite PRAGMA as text (diagnostics and tests; SQLite only).
@@ -264,13 +298,14 @@ impl Store {
         let at = now();
         let mut tx = self.pool.begin().await?;
         let row = sqlx::query(
-            "INSERT INTO jobs (name, parameters, created_by, created_at) \
-             VALUES ($1, $2, $3, $4) RETURNING id",
+            "INSERT INTO jobs (name, parameters, created_by, created_at, cell_id) \
+             VALUES ($1, $2, $3, $4, $5) RETURNING id",
         )
         .bind(name)
         .bind(parameters.to_string())
         .bind(who)
         .bind(&at)
+        .bind(&*self.cell)
         .fetch_one(&mut *tx)
         .await?;
         let job_id: i64 = row.try_get("id")?;
@@ -297,6 +332,7 @@ impl Store {
             parameters: parameters.clone(),
             created_by: who.to_owned(),
             created_at: at,
+            cell_id: self.cell.to_string(),
         };
         Ok((job, transition))
     }
@@ -314,9 +350,11 @@ impl Store {
         let _guard = self.write.lock().await;
         let mut tx = self.pool.begin().await?;
         let current = sqlx::query(
-            "SELECT to_state FROM transitions WHERE job_id = $1 ORDER BY id DESC LIMIT 1",
+            "SELECT t.to_state AS to_state FROM transitions t JOIN jobs j ON j.id = t.job_id \
+             WHERE t.job_id = $1 AND j.cell_id = $2 ORDER BY t.id DESC LIMIT 1",
         )
         .bind(job_id)
+        .bind(&*self.cell)
         .fetch_optional(&mut *tx)
         .await?;
         let Some(current) = current else {
@@ -337,10 +375,13 @@ impl Store {
 
     /// One job, or `None`.
     pub async fn job(&self, id: i64) -> Result<Option<JobRecord>> {
-        let row = sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs j WHERE j.id = $1"))
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?;
+        let row = sqlx::query(&format!(
+            "SELECT {JOB_COLUMNS} FROM jobs j WHERE j.id = $1 AND j.cell_id = $2"
+        ))
+        .bind(id)
+        .bind(&*self.cell)
+        .fetch_optional(&self.pool)
+        .await?;
         row.map(|r| job_from_row(&r)).transpose()
     }
 
@@ -355,22 +396,25 @@ impl Store {
         let rows = match state {
             Some(state) => {
                 sqlx::query(&format!(
-                    "SELECT * FROM (SELECT {JOB_COLUMNS} FROM jobs j) s \
+                    "SELECT * FROM (SELECT {JOB_COLUMNS} FROM jobs j WHERE j.cell_id = $5) s \
                      WHERE s.state = $1 OR s.state LIKE $2 ORDER BY s.id DESC LIMIT $3 OFFSET $4"
                 ))
                 .bind(state)
                 .bind(format!("{state}:%"))
                 .bind(limit)
                 .bind(offset)
+                .bind(&*self.cell)
                 .fetch_all(&self.pool)
                 .await?
             }
             None => {
                 sqlx::query(&format!(
-                    "SELECT {JOB_COLUMNS} FROM jobs j ORDER BY j.id DESC LIMIT $1 OFFSET $2"
+                    "SELECT {JOB_COLUMNS} FROM jobs j WHERE j.cell_id = $3 \
+                     ORDER BY j.id DESC LIMIT $1 OFFSET $2"
                 ))
                 .bind(limit)
                 .bind(offset)
+                .bind(&*self.cell)
                 .fetch_all(&self.pool)
                 .await?
             }
@@ -542,8 +586,8 @@ async fn insert_transition(
         let size = i64::try_from(a.size)
             .map_err(|_| StoreError::Corrupt(format!("artifact size {} too large", a.size)))?;
         sqlx::query(
-            "INSERT INTO artifacts (job_id, transition_id, kind, name, sha256, size, content_type) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7)",
+            "INSERT INTO artifacts (job_id, transition_id, kind, name, sha256, size, content_type, cell_id) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, (SELECT cell_id FROM jobs WHERE id = $1))",
         )
         .bind(job_id)
         .bind(id)
@@ -585,6 +629,7 @@ fn job_from_row(r: &AnyRow) -> Result<JobRecord> {
         parameters: json(&r.try_get::<String, _>("parameters")?)?,
         created_by: r.try_get("created_by")?,
         created_at: r.try_get("created_at")?,
+        cell_id: r.try_get("cell_id")?,
     })
 }
 
