@@ -166,7 +166,25 @@ impl Application {
 }
 
 /// Completes on Ctrl-C or SIGTERM.
-pub async fn shutdown_signal() {
+///
+/// SIGTERM is registered when this is called, not when the future is first
+/// polled: a SIGTERM that arrives right after start-up (systemd stopping a
+/// daemon that has just printed its port) must still stop it gracefully,
+/// not kill it with the hardware running. Call it inside the runtime.
+pub fn shutdown_signal() -> impl Future<Output = ()> + Send + 'static {
+    #[cfg(unix)]
+    let term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate());
+    #[cfg(not(unix))]
+    let term = ();
+    shutdown_signal_registered(term)
+}
+
+#[cfg(unix)]
+type TermSignal = std::io::Result<tokio::signal::unix::Signal>;
+#[cfg(not(unix))]
+type TermSignal = ();
+
+async fn shutdown_signal_registered(#[allow(unused_variables)] term: TermSignal) {
     let ctrl_c = async {
         if let Err(e) = tokio::signal::ctrl_c().await {
             tracing::error!("cannot listen for Ctrl-C: {e}");
@@ -175,7 +193,7 @@ pub async fn shutdown_signal() {
     };
     #[cfg(unix)]
     let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+        match term {
             Ok(mut s) => {
                 s.recv().await;
             }

@@ -75,6 +75,13 @@ impl Plant {
     /// Takes in one event.
     pub fn observe(&self, event: &CellEvent) {
         match event {
+            CellEvent::CellStatus { snapshot } if snapshot.time_ms == 0 => {
+                // A snapshot without a time (a driver that does not stamp
+                // its status): observed now.
+                let mut stamped = snapshot.clone();
+                stamped.time_ms = now_ms();
+                self.mtconnect.agent.apply_snapshot(&stamped)
+            }
             CellEvent::CellStatus { snapshot } => self.mtconnect.agent.apply_snapshot(snapshot),
             CellEvent::JobCreated { job } => self.mtconnect.agent.apply_job(
                 job.id,

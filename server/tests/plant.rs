@@ -1266,6 +1266,21 @@ async fn two_cells_on_one_database_never_touch_each_others_jobs() {
         .get_json(&format!("/api/v1/jobs/{ja}/report"), &b.viewer)
         .await;
     assert_eq!(report["error"]["code"], "not_found");
+    let (_, detail) = a.get_json(&format!("/api/v1/jobs/{ja}"), &a.viewer).await;
+    let nominal = detail["artifacts"][0]["id"].as_i64().unwrap();
+    let (status, _) = b
+        .get_json(&format!("/api/v1/jobs/{ja}/artifacts/{nominal}"), &b.viewer)
+        .await;
+    assert_eq!(status, 404, "cell b cannot download cell a's artifacts");
+    let r = a
+        .client
+        .get(a.url(&format!("/api/v1/jobs/{ja}/artifacts/{nominal}")))
+        .bearer_auth(&a.viewer)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "its own cell can");
+    assert_eq!(r.bytes().await.unwrap().as_ref(), TETRA_STL.as_bytes());
 
     // A restart of cell b recovers only its own jobs: a's running job stays.
     b.stop().await;

@@ -60,10 +60,12 @@ pub fn serve(
         let app = Application::build(settings, Arc::new(NotBuiltExecutor))
             .await
             .context("cannot start the daemon")?;
+        // Before the line below: a SIGTERM right after it stops gracefully.
+        let shutdown = shutdown_signal();
         // Tests and scripts read this line to find the port.
         writeln!(out, "mendcell listening on http://{}", app.addr())?;
         out.flush()?;
-        app.run_until_stopped(shutdown_signal())
+        app.run_until_stopped(shutdown)
             .await
             .context("the daemon stopped with an error")
     })

@@ -460,10 +460,11 @@ impl Store {
     pub async fn artifact(&self, job_id: i64, artifact_id: i64) -> Result<Option<ArtifactRecord>> {
         let row = sqlx::query(
             "SELECT id, job_id, transition_id, kind, name, sha256, size, content_type \
-             FROM artifacts WHERE job_id = $1 AND id = $2",
+             FROM artifacts WHERE job_id = $1 AND id = $2 AND cell_id = $3",
         )
         .bind(job_id)
         .bind(artifact_id)
+        .bind(&*self.cell)
         .fetch_optional(&self.pool)
         .await?;
         row.map(|r| artifact_from_row(&r)).transpose()
