@@ -644,7 +644,19 @@ async fn bad_requests_and_a_small_buffer_get_mtconnect_errors() {
         "a heartbeat carries no data"
     );
     assert_eq!(header_attr(&docs[0], "nextSequence"), next);
-    app.stop().await;
+
+    // An open stream does not hold the daemon up when it stops.
+    let r = app
+        .client
+        .get(app.url("/mtconnect/sample?interval=10&heartbeat=3600000"))
+        .send()
+        .await
+        .unwrap();
+    let docs = read_stream(r, |docs| !docs.is_empty()).await;
+    validate(&docs[0]);
+    tokio::time::timeout(Duration::from_secs(30), app.stop())
+        .await
+        .expect("the daemon stops with a client streaming");
 }
 
 #[tokio::test]
@@ -1015,6 +1027,37 @@ async fn webhooks_are_signed_retried_and_recorded() {
     assert_eq!(r.status(), 204);
     let (_, list) = app.get_json("/api/v1/webhooks", &app.admin).await;
     assert_eq!(list.as_array().unwrap().len(), 0);
+    // A second hook gets the next event; the removed one does not (both
+    // are chosen in one pass over the hooks, so this cannot race).
+    let other = Receiver::default();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let other_url = format!("http://{}/other", listener.local_addr().unwrap());
+    let router = axum::Router::new()
+        .route("/other", axum::routing::post(receive))
+        .with_state(other.clone());
+    tokio::spawn(async move { axum::serve(listener, router).await.unwrap() });
+    let r = register(
+        &app.operator,
+        serde_json::json!({"url": other_url, "events": ["job_created"]}),
+    )
+    .await
+    .unwrap();
+    assert_eq!(r.status(), 201);
+    let before = receiver.got.lock().unwrap().len();
+    let (_, job) = app.upload(None, "{}").await;
+    let second = job["job"]["id"].as_i64().unwrap();
+    eventually("the other hook gets the new job", || {
+        let got = other.got.lock().unwrap().len();
+        async move { got >= 1 }
+    })
+    .await;
+    let body: Value = serde_json::from_str(&other.got.lock().unwrap()[0].1).unwrap();
+    assert_eq!(body["event"]["job"]["id"], second);
+    assert_eq!(
+        receiver.got.lock().unwrap().len(),
+        before,
+        "the removed hook got nothing"
+    );
     let (text_status, _, metrics) = app.fetch("/metrics").await;
     assert_eq!(text_status, 200);
     assert_eq!(
