@@ -48,10 +48,12 @@ impl Plant {
                 settings.webhooks.clone(),
                 metrics.clone(),
                 settings.mtconnect.device_uuid.clone(),
+                stopping.clone(),
             ),
             metrics,
             trusted: Arc::new(settings.metrics.trusted_networks.clone()),
         };
+        plant.webhooks.resume();
         let mut rx = events.subscribe();
         let this = plant.clone();
         tokio::spawn(async move {

@@ -13,8 +13,9 @@
 //!   error) is a row in the store; `GET /api/v1/webhooks/{id}/deliveries`.
 //!
 //! Deliveries are at least once and, after a retry, may arrive out of
-//! order: order by `event.transition.id`. A delivery still retrying when
-//! the daemon stops is not resumed (its attempts stay recorded).
+//! order: order by `event.transition.id`. Deliveries stop when the daemon
+//! stops; at the next start every undelivered one with attempts left is
+//! resumed, its attempts numbered on from the record.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -92,6 +93,8 @@ pub struct Webhooks {
     metrics: Arc<Metrics>,
     /// The cell's MTConnect uuid, so a plant MES can tell cells apart.
     cell: String,
+    /// Flips to `true` when the daemon stops: deliveries stop retrying.
+    stopping: tokio::sync::watch::Receiver<bool>,
 }
 
 impl Webhooks {
@@ -100,6 +103,7 @@ impl Webhooks {
         settings: WebhookSettings,
         metrics: Arc<Metrics>,
         cell: String,
+        stopping: tokio::sync::watch::Receiver<bool>,
     ) -> Webhooks {
         Webhooks {
             store,
@@ -107,6 +111,68 @@ impl Webhooks {
             client: reqwest::Client::new(),
             metrics,
             cell,
+            stopping,
+        }
+    }
+
+    /// Resumes the deliveries an earlier run left undelivered (the daemon
+    /// stopped while they were retrying). Returns at once.
+    pub fn resume(&self) {
+        let this = self.clone();
+        tokio::spawn(async move {
+            let pending = match this.store.pending_deliveries().await {
+                Ok(p) => p,
+                Err(e) => {
+                    tracing::error!("cannot read undelivered webhook deliveries: {e}");
+                    return;
+                }
+            };
+            for (delivery, attempts) in pending {
+                let next = u32::try_from(attempts)
+                    .unwrap_or(u32::MAX)
+                    .saturating_add(1);
+                if next > this.settings.max_attempts {
+                    continue;
+                }
+                let hook = match this.store.webhook(delivery.webhook_id).await {
+                    Ok(Some(h)) => h,
+                    Ok(None) => continue,
+                    Err(e) => {
+                        tracing::error!(
+                            delivery = delivery.id,
+                            "cannot resume a webhook delivery: {e}"
+                        );
+                        continue;
+                    }
+                };
+                tracing::info!(
+                    webhook = hook.id,
+                    delivery = delivery.id,
+                    attempt = next,
+                    "resuming a webhook delivery left undelivered when the daemon stopped"
+                );
+                let kind = EVENT_TYPES
+                    .iter()
+                    .copied()
+                    .find(|k| *k == delivery.event_type)
+                    .unwrap_or("job_transition");
+                let this = this.clone();
+                tokio::spawn(async move {
+                    this.deliver(hook, delivery.id, kind, delivery.body, next)
+                        .await
+                });
+            }
+        });
+    }
+
+    /// Waits `d`; false when the daemon is stopping.
+    async fn wait(&mut self, d: Duration) -> bool {
+        if *self.stopping.borrow() {
+            return false;
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(d) => true,
+            _ = self.stopping.changed() => false,
         }
     }
 
@@ -149,7 +215,9 @@ impl Webhooks {
             match self.store.add_delivery(hook.id, kind, job_id, &body).await {
                 Ok(delivery_id) => {
                     let this = self.clone();
-                    tokio::spawn(async move { this.deliver(hook, delivery_id, kind, body).await });
+                    tokio::spawn(
+                        async move { this.deliver(hook, delivery_id, kind, body, 1).await },
+                    );
                 }
                 Err(e) => tracing::error!(
                     webhook = hook.id,
@@ -159,13 +227,25 @@ impl Webhooks {
         }
     }
 
-    async fn deliver(self, hook: WebhookRecord, delivery_id: i64, kind: &str, body: String) {
+    async fn deliver(
+        mut self,
+        hook: WebhookRecord,
+        delivery_id: i64,
+        kind: &str,
+        body: String,
+        first_attempt: u32,
+    ) {
         let signature = sign(&hook.secret, body.as_bytes());
-        let mut backoff = Duration::from_millis(self.settings.initial_backoff_ms);
         let max_backoff = Duration::from_millis(self.settings.max_backoff_ms);
+        let mut backoff = Duration::from_millis(self.settings.initial_backoff_ms)
+            .saturating_mul(1 << first_attempt.saturating_sub(1).min(20))
+            .min(max_backoff);
         let max = self.settings.max_attempts.max(1);
-        for attempt in 1..=max {
-            let sent = self
+        for attempt in first_attempt.max(1)..=max {
+            if *self.stopping.borrow() {
+                return;
+            }
+            let request = self
                 .client
                 .post(&hook.url)
                 .timeout(Duration::from_millis(self.settings.timeout_ms))
@@ -179,8 +259,13 @@ impl Webhooks {
                 .header("x-mendcell-attempt", attempt.to_string())
                 .header(SIGNATURE_HEADER, &signature)
                 .body(body.clone())
-                .send()
-                .await;
+                .send();
+            let mut stopping = self.stopping.clone();
+            let sent = tokio::select! {
+                sent = request => sent,
+                // Not recorded: the attempt did not finish; the next start resumes it.
+                _ = stopping.changed() => return,
+            };
             let (status, error, ok) = match sent {
                 Ok(r) if r.status().is_success() => {
                     (Some(i64::from(r.status().as_u16())), String::new(), true)
@@ -227,7 +312,9 @@ impl Webhooks {
                 "webhook delivery failed, retrying in {} ms: {error}",
                 backoff.as_millis()
             );
-            tokio::time::sleep(backoff).await;
+            if !self.wait(backoff).await {
+                return;
+            }
             backoff = (backoff * 2).min(max_backoff);
         }
     }

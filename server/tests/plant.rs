@@ -1426,3 +1426,89 @@ fn the_daemon_logs_json_lines_when_stderr_is_not_a_terminal() {
         "{stderr}"
     );
 }
+
+#[tokio::test]
+async fn undelivered_webhooks_resume_after_a_restart_and_stop_with_the_daemon() {
+    let receiver = Receiver::default();
+    *receiver.fail_first.lock().unwrap() = usize::MAX;
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let hook_url = format!("http://{}/mes/hook", listener.local_addr().unwrap());
+    let router = axum::Router::new()
+        .route("/mes/hook", axum::routing::post(receive))
+        .with_state(receiver.clone());
+    tokio::spawn(async move { axum::serve(listener, router).await.unwrap() });
+    let dir = tempfile::tempdir().unwrap();
+    let tweak = |s: &mut Settings| {
+        s.webhooks.initial_backoff_ms = 10;
+        s.webhooks.max_backoff_ms = 10;
+        s.webhooks.max_attempts = 100;
+    };
+    let app = spawn(dir.path(), Arc::new(ScriptedExecutor::new()), tweak).await;
+    let r = app
+        .client
+        .post(app.url("/api/v1/webhooks"))
+        .bearer_auth(&app.operator)
+        .json(&serde_json::json!({"url": hook_url, "events": ["job_created"]}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let hook: Value = r.json().await.unwrap();
+    let hook_id = hook["webhook"]["id"].as_i64().unwrap();
+    let (_, job) = app.upload(None, "{}").await;
+    let job_id = job["job"]["id"].as_i64().unwrap();
+    eventually("the receiver refuses a few attempts", || {
+        let got = receiver.got.lock().unwrap().len();
+        async move { got >= 3 }
+    })
+    .await;
+    app.stop().await;
+
+    // Stopped: no more attempts, even though the receiver would now accept.
+    *receiver.fail_first.lock().unwrap() = 0;
+    let after_stop = receiver.got.lock().unwrap().len();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let quiet = receiver.got.lock().unwrap().len();
+    assert!(
+        quiet <= after_stop + 1,
+        "at most the attempt in flight: {after_stop} → {quiet}"
+    );
+
+    // Started again: the delivery resumes and gets through.
+    let app = spawn(dir.path(), Arc::new(ScriptedExecutor::new()), tweak).await;
+    let path = format!("/api/v1/webhooks/{hook_id}/deliveries");
+    eventually("the delivery resumes and is delivered", || {
+        let (app, path) = (&app, &path);
+        async move {
+            let (_, d) = app.get_json(path, &app.operator).await;
+            d[0]["delivered"] == true
+        }
+    })
+    .await;
+    let (_, deliveries) = app.get_json(&path, &app.operator).await;
+    assert_eq!(
+        deliveries.as_array().unwrap().len(),
+        1,
+        "no new delivery, the same one"
+    );
+    let attempts = deliveries[0]["attempts"].as_array().unwrap();
+    let numbers: Vec<i64> = attempts
+        .iter()
+        .map(|a| a["attempt"].as_i64().unwrap())
+        .collect();
+    assert_eq!(
+        numbers,
+        (1..=numbers.len() as i64).collect::<Vec<_>>(),
+        "numbered on"
+    );
+    assert!(numbers.len() >= 4);
+    let got = receiver.got.lock().unwrap().clone();
+    let (headers, body) = got.last().unwrap();
+    assert_eq!(
+        headers["x-mendcell-delivery"].to_str().unwrap(),
+        deliveries[0]["id"].to_string()
+    );
+    let body: Value = serde_json::from_str(body).unwrap();
+    assert_eq!(body["event"]["job"]["id"], job_id);
+    app.stop().await;
+}

@@ -357,6 +357,40 @@ impl Store {
         Ok(())
     }
 
+    /// Deliveries of this cell's active hooks that no attempt delivered,
+    /// oldest first, with how many attempts they had.
+    pub async fn pending_deliveries(&self) -> Result<Vec<(DeliveryRecord, i64)>> {
+        let rows = sqlx::query(
+            "SELECT d.id AS id, d.webhook_id AS webhook_id, d.event_type AS event_type, \
+             d.job_id AS job_id, d.body AS body, d.created_at AS created_at, \
+             (SELECT COUNT(*) FROM webhook_attempts a WHERE a.delivery_id = d.id) AS attempts \
+             FROM webhook_deliveries d JOIN webhooks w ON w.id = d.webhook_id \
+             WHERE w.cell_id = $1 AND w.deleted_at IS NULL AND NOT EXISTS \
+             (SELECT 1 FROM webhook_attempts a WHERE a.delivery_id = d.id AND a.ok = 1) \
+             ORDER BY d.id",
+        )
+        .bind(&*self.cell)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok((
+                    DeliveryRecord {
+                        id: r.try_get("id")?,
+                        webhook_id: r.try_get("webhook_id")?,
+                        event_type: r.try_get("event_type")?,
+                        job_id: r.try_get("job_id")?,
+                        body: r.try_get("body")?,
+                        created_at: r.try_get("created_at")?,
+                        attempts: Vec::new(),
+                        delivered: false,
+                    },
+                    r.try_get::<i64, _>("attempts")?,
+                ))
+            })
+            .collect()
+    }
+
     /// A hook's deliveries, newest first, with their attempts.
     pub async fn deliveries(&self, webhook_id: i64, limit: i64) -> Result<Vec<DeliveryRecord>> {
         let rows = sqlx::query(
