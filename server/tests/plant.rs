@@ -413,6 +413,19 @@ async fn mtconnect_stream_tells_the_story_of_a_program() {
     }
     let (_, _, root) = app.fetch("/mtconnect").await;
     validate(&root);
+    // Device-scoped requests (Part 1 §8.2) by name or uuid.
+    for path in [
+        "/mtconnect/mendcell/probe",
+        "/mtconnect/mendcell-cell-1/current",
+    ] {
+        let (status, _, doc) = app.fetch(path).await;
+        assert_eq!(status, 200, "{path}: {doc}");
+        validate(&doc);
+    }
+    let (status, _, doc) = app.fetch("/mtconnect/lathe-2/sample").await;
+    assert_eq!(status, 404);
+    validate(&doc);
+    assert!(doc.contains("errorCode=\"NO_DEVICE\""), "{doc}");
 
     // Before any snapshot the controller is UNAVAILABLE.
     let (_, _, current) = app.fetch("/mtconnect/current").await;

@@ -82,6 +82,21 @@ fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
         ("GET", "/mtconnect/current", get(mtconnect::current)),
         ("GET", "/mtconnect/sample", get(mtconnect::sample)),
         ("GET", "/mtconnect/assets", get(mtconnect::assets)),
+        (
+            "GET",
+            "/mtconnect/{device}/probe",
+            get(mtconnect::device_probe),
+        ),
+        (
+            "GET",
+            "/mtconnect/{device}/current",
+            get(mtconnect::device_current),
+        ),
+        (
+            "GET",
+            "/mtconnect/{device}/sample",
+            get(mtconnect::device_sample),
+        ),
     ]
 }
 

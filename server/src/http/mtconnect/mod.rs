@@ -20,7 +20,7 @@ use std::time::Duration;
 
 use axum::body::{Body, Bytes};
 use axum::extract::rejection::QueryRejection;
-use axum::extract::{Query, State};
+use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use tokio::sync::watch;
@@ -554,4 +554,90 @@ impl Streamer {
         )
             .into_response()
     }
+}
+
+/// Answers `f` when `device` names this cell (its name or uuid), else
+/// NO_DEVICE (Part 1 §8.2: `/{device}/probe` etc. address one device).
+async fn for_device<F, Fut>(
+    state: State<AppState>,
+    device: &str,
+    headers: HeaderMap,
+    query: Result<Query<Vec<(String, String)>>, QueryRejection>,
+    reader: Result<Reader, ApiError>,
+    f: F,
+) -> Response
+where
+    F: FnOnce(
+        State<AppState>,
+        Result<Reader, ApiError>,
+        HeaderMap,
+        Result<Query<Vec<(String, String)>>, QueryRejection>,
+    ) -> Fut,
+    Fut: std::future::Future<Output = Response>,
+{
+    let mt = &state.plant.mtconnect;
+    if device != mt.device.name && device != mt.device.uuid {
+        let json = headers
+            .get(header::ACCEPT)
+            .and_then(|v| v.to_str().ok())
+            .is_some_and(|v| v.contains("application/json"));
+        if let Err(e) = reader {
+            return mt.error(e.status, ErrorCode::Unauthorized, &e.message, json);
+        }
+        return mt.error(
+            StatusCode::NOT_FOUND,
+            ErrorCode::NoDevice,
+            &format!(
+                "no device `{device}`; this agent serves `{}` (uuid `{}`)",
+                mt.device.name, mt.device.uuid
+            ),
+            json,
+        );
+    }
+    f(state, reader, headers, query).await
+}
+
+/// The device model of one device (`/{device}/probe`).
+#[utoipa::path(get, path = "/mtconnect/{device}/probe", tag = "mtconnect",
+    params(("device" = String, Path, description = "the device's name or uuid")),
+    responses((status = 200, description = "MTConnectDevices document", content_type = "application/xml"),
+        (status = 404, description = "MTConnectError NO_DEVICE")))]
+pub async fn device_probe(
+    state: State<AppState>,
+    Path(device): Path<String>,
+    reader: Result<Reader, ApiError>,
+    headers: HeaderMap,
+    query: Result<Query<Vec<(String, String)>>, QueryRejection>,
+) -> Response {
+    for_device(state, &device, headers, query, reader, probe).await
+}
+
+/// `/current` of one device.
+#[utoipa::path(get, path = "/mtconnect/{device}/current", tag = "mtconnect",
+    params(("device" = String, Path, description = "the device's name or uuid")),
+    responses((status = 200, description = "MTConnectStreams document", content_type = "application/xml"),
+        (status = 404, description = "MTConnectError NO_DEVICE")))]
+pub async fn device_current(
+    state: State<AppState>,
+    Path(device): Path<String>,
+    reader: Result<Reader, ApiError>,
+    headers: HeaderMap,
+    query: Result<Query<Vec<(String, String)>>, QueryRejection>,
+) -> Response {
+    for_device(state, &device, headers, query, reader, current).await
+}
+
+/// `/sample` of one device.
+#[utoipa::path(get, path = "/mtconnect/{device}/sample", tag = "mtconnect",
+    params(("device" = String, Path, description = "the device's name or uuid")),
+    responses((status = 200, description = "MTConnectStreams document", content_type = "application/xml"),
+        (status = 404, description = "MTConnectError NO_DEVICE")))]
+pub async fn device_sample(
+    state: State<AppState>,
+    Path(device): Path<String>,
+    reader: Result<Reader, ApiError>,
+    headers: HeaderMap,
+    query: Result<Query<Vec<(String, String)>>, QueryRejection>,
+) -> Response {
+    for_device(state, &device, headers, query, reader, sample).await
 }

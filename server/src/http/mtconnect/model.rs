@@ -525,6 +525,7 @@ pub enum ErrorCode {
     OutOfRange,
     InvalidRequest,
     Unsupported,
+    NoDevice,
     InternalError,
 }
 
@@ -535,6 +536,7 @@ impl ErrorCode {
             ErrorCode::OutOfRange => "OUT_OF_RANGE",
             ErrorCode::InvalidRequest => "INVALID_REQUEST",
             ErrorCode::Unsupported => "UNSUPPORTED",
+            ErrorCode::NoDevice => "NO_DEVICE",
             ErrorCode::InternalError => "INTERNAL_ERROR",
         }
     }
