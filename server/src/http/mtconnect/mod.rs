@@ -1,6 +1,7 @@
 //! The MTConnect agent (standard 2.4) at `/mtconnect`: `/probe`, `/current`,
 //! `/sample`, `/assets` (MTConnect Part 1 "Overview and Fundamentals" §8
-//! "REST protocol"). XML by default; JSON with `Accept: application/json`
+//! "REST protocol"), and `/{device}/probe|current|sample` for the one
+//! device (by name or uuid). XML by default; JSON with `Accept: application/json`
 //! or `?format=json`. With `interval=` (ms), `/current` and `/sample` stream
 //! documents as `multipart/x-mixed-replace` parts (Part 1 §8.3.4): at most
 //! one every `interval`, and an empty one after `heartbeat` ms with no new
