@@ -33,6 +33,10 @@ pub struct Settings {
     pub sim: crate::hardware::runtime::SimSettings,
     /// Motion controller and machine limits (see `hardware/motion/settings.rs`).
     pub motion: crate::hardware::motion::settings::MotionSettings,
+    pub mtconnect: crate::plant_settings::MtconnectSettings,
+    pub webhooks: crate::plant_settings::WebhookSettings,
+    pub metrics: crate::plant_settings::MetricsSettings,
+    pub fleet: crate::plant_settings::FleetSettings,
 }
 
 impl Settings {
@@ -203,6 +207,7 @@ impl Settings {
                 expected,
             });
         }
+        crate::plant_settings::validate(&self.mtconnect, &self.webhooks, &self.fleet, path)?;
         Ok(())
     }
 }

@@ -3,7 +3,7 @@
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use super::{admin, auth, events, jobs};
+use super::{admin, auth, events, fleet, jobs, metrics, mtconnect, report, webhooks};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -25,6 +25,21 @@ use super::{admin, auth, events, jobs};
         admin::delete_token,
         admin::list_users,
         admin::create_user,
+        report::job_report,
+        webhooks::create_webhook,
+        webhooks::list_webhooks,
+        webhooks::delete_webhook,
+        webhooks::list_deliveries,
+        fleet::fleet_jobs,
+        metrics::metrics,
+        mtconnect::root,
+        mtconnect::probe,
+        mtconnect::current,
+        mtconnect::sample,
+        mtconnect::assets,
+        mtconnect::device_probe,
+        mtconnect::device_current,
+        mtconnect::device_sample,
     ),
     components(schemas(crate::events::CellEvent, crate::auth::Role)),
     modifiers(&Security),
