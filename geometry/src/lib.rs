@@ -17,6 +17,7 @@ pub mod math;
 pub mod mesh;
 pub mod pipeline;
 pub mod registration;
+pub mod strategy;
 pub mod synth;
 
 pub use cloud::PointCloud;

@@ -23,6 +23,7 @@ pub struct Settings {
     pub sampling: crate::scan_settings::SamplingSettings,
     pub align: crate::scan_settings::AlignSettings,
     pub damage: crate::scan_settings::DamageSettings,
+    pub strategy: crate::strategy_settings::StrategySettings,
 }
 
 impl Settings {

@@ -226,11 +226,36 @@ fn synth_then_repair_writes_the_outputs_and_finds_the_damage() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    for f in ["scan_clean.ply", "damage.ply", "report.json"] {
+    for f in [
+        "scan_clean.ply",
+        "damage.ply",
+        "report.json",
+        "prepared.stl",
+        "deposit.stl",
+    ] {
         assert!(result.join(f).is_file(), "{f}");
     }
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(result.join("report.json")).unwrap()).unwrap();
+    // The repair strategy (issue 4): volumes that balance, one checked cut.
+    let v = &report["volumes"];
+    let (nominal, prepared, deposit) = (
+        v["nominal_mm3"].as_f64().unwrap(),
+        v["prepared_mm3"].as_f64().unwrap(),
+        v["deposit_mm3"].as_f64().unwrap(),
+    );
+    assert!(
+        (prepared + deposit - nominal).abs() <= 1e-4 * nominal,
+        "{v}"
+    );
+    assert!(deposit > 0.0);
+    let cut = &report["damage"]["regions"][0];
+    assert!(cut["table"]["a_deg"].as_f64().is_some(), "{cut}");
+    assert!(cut["checks"]["ok"].as_bool().unwrap(), "{cut}");
+    let id = cut["cut_id"].as_u64().unwrap();
+    assert!(result.join(format!("deposit_region_{id}.stl")).is_file());
+    let deposit_stl = mend_geometry::io::read_stl_file(&result.join("deposit.stl"), 0.0).unwrap();
+    assert!(deposit_stl.mesh.topology().is_watertight());
     let truth: serde_json::Value =
         serde_json::from_slice(&std::fs::read(case.join("truth.json")).unwrap()).unwrap();
     // The translation matches the truth (4x4 row-major, within 0.05 mm; the

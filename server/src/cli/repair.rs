@@ -11,6 +11,8 @@ use mend_geometry::io::{self, PlyWriteOptions};
 use mend_geometry::math::Isometry3;
 use mend_geometry::pipeline::{scan_to_damage, ScanToDamage, Stage};
 use mend_geometry::registration::merge::{merge_views, Merged, View};
+use mend_geometry::strategy::{self, RepairPlan};
+use mend_geometry::TriMesh;
 use serde_json::json;
 
 use crate::config::Settings;
@@ -145,11 +147,34 @@ pub fn run_repair(
     let result = result?;
     timings.extend(stage_times);
 
+    // The cut, the prepared part and the deposit, in F0 (thesis §3.6–3.8).
+    let t = Instant::now();
+    let machine_from_nominal = result.alignment.machine_from_nominal;
+    let nominal_in_machine = TriMesh {
+        vertices: nominal
+            .mesh
+            .vertices
+            .iter()
+            .map(|p| machine_from_nominal * p)
+            .collect(),
+        triangles: nominal.mesh.triangles.clone(),
+    };
+    let regions = strategy::regions_from_damage(&result.clean_scan, &result.damage);
+    let plan = strategy::plan(
+        &nominal_in_machine,
+        &regions,
+        &settings.strategy.config(&settings.table),
+    )
+    .with_context(|| format!("repair strategy for {}", nominal_path.display()))?;
+    timings.insert("strategy", t.elapsed().as_secs_f64() * 1e3);
+
     let t = Instant::now();
     write_outputs(dir, &result)?;
+    write_plan(dir, &plan)?;
     timings.insert("write", t.elapsed().as_secs_f64() * 1e3);
     timings.insert("total", total.elapsed().as_secs_f64() * 1e3);
-    let report = report_json(&result, &timings);
+    let mut report = report_json(&result, &timings);
+    add_plan(&mut report, &plan);
     let report_path = dir.join("report.json");
     std::fs::write(&report_path, serde_json::to_vec_pretty(&report)?)
         .with_context(|| format!("cannot write {}", report_path.display()))?;
@@ -167,8 +192,84 @@ pub fn run_repair(
             total.elapsed().as_secs_f64()
         ),
     );
+    let v = &plan.volumes;
+    super::out_line(
+        out,
+        &format!(
+            "strategy: {} cut(s), deposit {:.1} mm³, prepared {:.1} mm³ of {:.1} mm³ nominal; checks {}",
+            plan.regions.len(),
+            v.deposit_mm3,
+            v.prepared_mm3,
+            v.nominal_mm3,
+            if plan.checks.all_ok { "pass" } else { "FAIL (see report.json strategy.checks)" }
+        ),
+    );
     super::out_line(out, &format!("wrote {}", report_path.display()));
     Ok(())
+}
+
+/// `prepared.stl`, `deposit.stl` and `deposit_region_<id>.stl` (F0, table at home).
+fn write_plan(dir: &Path, plan: &RepairPlan) -> anyhow::Result<()> {
+    io::write_stl_file(
+        &dir.join("prepared.stl"),
+        &plan.prepared,
+        io::StlFormat::Binary,
+    )?;
+    io::write_stl_file(
+        &dir.join("deposit.stl"),
+        &plan.deposit,
+        io::StlFormat::Binary,
+    )?;
+    for r in &plan.regions {
+        io::write_stl_file(
+            &dir.join(format!("deposit_region_{}.stl", r.id)),
+            &r.deposit,
+            io::StlFormat::Binary,
+        )?;
+    }
+    Ok(())
+}
+
+/// One cut as report.json shows it.
+fn cut_json(r: &strategy::RegionPlan) -> serde_json::Value {
+    json!({
+        "id": r.id,
+        "merged_ids": r.merged_ids,
+        "table": {"a_deg": r.a_deg, "b_deg": r.b_deg},
+        "access_axis": [r.access_axis.x, r.access_axis.y, r.access_axis.z],
+        "removed_mm3": r.removed_mm3,
+        "checks": r.checks,
+        "candidates": r.candidates,
+    })
+}
+
+/// Adds `volumes`, `strategy` and each damage region's cut to report.json.
+pub fn add_plan(report: &mut serde_json::Value, plan: &RepairPlan) {
+    report["volumes"] = json!(plan.volumes);
+    report["strategy"] = json!({
+        "cut": plan.cut,
+        "checks": plan.checks,
+        "nominal_repairs": plan.nominal_repairs,
+        "regions": plan.regions.iter().map(cut_json).collect::<Vec<_>>(),
+    });
+    if let Some(regions) = report["damage"]["regions"].as_array_mut() {
+        for entry in regions {
+            let Some(id) = entry["id"].as_u64() else {
+                continue;
+            };
+            if let Some(cut) = plan
+                .regions
+                .iter()
+                .find(|r| r.merged_ids.iter().any(|&m| u64::from(m) == id))
+            {
+                let c = cut_json(cut);
+                for key in ["table", "access_axis", "removed_mm3", "checks"] {
+                    entry[key] = c[key].clone();
+                }
+                entry["cut_id"] = json!(cut.id);
+            }
+        }
+    }
 }
 
 fn write_outputs(dir: &Path, result: &ScanToDamage) -> anyhow::Result<()> {
