@@ -113,6 +113,7 @@ fn boundary(d: &Damage, p: &Point3) -> f64 {
 /// of `axis`, and the ideal cut's volume along `axis`: the union of the
 /// tool's cones over those voxels, intersected with the nominal, by voxel
 /// counting.
+#[allow(clippy::too_many_arguments)]
 fn ideal_cut(
     part: &DamagedPart,
     damage: &Damage,
