@@ -730,9 +730,11 @@ mod tests {
         config.tool.mill_diameter_mm = f64::NAN;
         let err = config.cut_shape().unwrap_err();
         assert!(err.to_string().contains("mill_diameter_mm"), "{err}");
-        let mut config = StrategyConfig::default();
-        config.pitch_min_deg = 10.0;
-        config.pitch_max_deg = -10.0;
+        let config = StrategyConfig {
+            pitch_min_deg: 10.0,
+            pitch_max_deg: -10.0,
+            ..StrategyConfig::default()
+        };
         assert!(matches!(
             config.cut_shape(),
             Err(StrategyError::InvalidConfig { .. })
