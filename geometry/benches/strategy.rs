@@ -2,7 +2,8 @@
 //! orientation search, both meshes (and the per-run checks) of
 //! `strategy::plan` on the die with two damage sites, the damaged points
 //! sampled densely on the true damaged surface. Goal: ≤ 1.0 s on the 2-core
-//! reference machine.
+//! reference machine. Measured: 858 ms (832–889 ms) for 103,595 points on
+//! the shared 2-core box under load from other builds (load average ~13).
 //!
 //! `MENDCELL_BENCH_POINTS` overrides the number of points.
 
