@@ -740,4 +740,30 @@ mod tests {
             Err(StrategyError::InvalidConfig { .. })
         ));
     }
+
+    #[test]
+    fn no_damage_leaves_the_nominal_whole() {
+        let die = crate::synth::parts::die(40.0).expect("die");
+        let plan = plan(&die, &[], &StrategyConfig::default()).expect("plan");
+        assert!(plan.regions.is_empty());
+        assert!(plan.deposit.triangles.is_empty());
+        let rel = (plan.volumes.prepared_mm3 - die.signed_volume()).abs() / die.signed_volume();
+        assert!(rel < 1e-9, "{rel}");
+        assert!(plan.checks.all_ok, "{:?}", plan.checks);
+    }
+
+    #[test]
+    fn a_region_with_a_nan_point_is_refused() {
+        let die = crate::synth::parts::die(40.0).expect("die");
+        let region = RegionInput {
+            id: 7,
+            points_in_machine: vec![Point3::new(0.0, 0.0, 39.0), Point3::new(f64::NAN, 0.0, 0.0)],
+            mean_outward_normal: Vector3::z(),
+        };
+        let err = plan(&die, &[region], &StrategyConfig::default()).unwrap_err();
+        assert!(
+            matches!(err, StrategyError::BadRegion { id: 7, .. }),
+            "{err}"
+        );
+    }
 }
