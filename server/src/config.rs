@@ -37,6 +37,7 @@ pub struct Settings {
     pub webhooks: crate::plant_settings::WebhookSettings,
     pub metrics: crate::plant_settings::MetricsSettings,
     pub fleet: crate::plant_settings::FleetSettings,
+    pub strategy: crate::strategy_settings::StrategySettings,
 }
 
 impl Settings {

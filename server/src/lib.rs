@@ -19,5 +19,6 @@ pub mod scan_plan;
 pub mod scan_settings;
 pub mod store;
 pub mod webhooks;
+pub mod strategy_settings;
 
 pub use config::Settings;
