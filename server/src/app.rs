@@ -61,6 +61,20 @@ impl Application {
         settings: Settings,
         executor: Arc<dyn StepExecutor>,
     ) -> Result<Application, ServeError> {
+        let (events, _) = broadcast::channel(EVENT_CAPACITY);
+        Application::build_with_cell(settings, executor, events, None).await
+    }
+
+    /// [`Application::build`] for a daemon that owns a cell: `events` is the
+    /// channel the cell already announces on; the cell's status goes out on
+    /// it at `cell.status_hz`, and the cell is reachable from the API (status,
+    /// reset).
+    pub async fn build_with_cell(
+        settings: Settings,
+        executor: Arc<dyn StepExecutor>,
+        events: broadcast::Sender<crate::events::CellEvent>,
+        cell: Option<Arc<crate::hardware::runtime::CellRuntime>>,
+    ) -> Result<Application, ServeError> {
         let data_dir = settings.server.data_dir.clone();
         std::fs::create_dir_all(&data_dir).map_err(|source| ServeError::DataDir {
             path: data_dir.clone(),
@@ -70,7 +84,6 @@ impl Application {
             .await?
             .with_cell(&settings.fleet.cell_id);
         let artifacts = ArtifactStore::open(&data_dir)?;
-        let (events, _) = broadcast::channel(EVENT_CAPACITY);
         let runner = Runner::new(store, artifacts, executor, events.clone());
         let recovered = runner.recover().await?;
         if recovered > 0 {
@@ -96,6 +109,7 @@ impl Application {
             &events,
             stopping.clone(),
         );
+        let events_for_status = events.clone();
         let state = AppState {
             runner,
             events,
@@ -104,7 +118,15 @@ impl Application {
             max_upload_bytes,
             cors_origins: Arc::new(settings.server.cors_origins.clone()),
             plant,
+            cell: cell.clone(),
         };
+        if let Some(cell) = &cell {
+            tokio::spawn(crate::hardware::publish::publish_status(
+                cell.snapshot(),
+                events_for_status,
+                settings.cell.status_hz,
+            ));
+        }
         Ok(Application {
             listener,
             addr,

@@ -9,7 +9,8 @@ use anyhow::Context;
 use crate::app::{shutdown_signal, Application};
 use crate::auth::{hash_password, new_secret, Role};
 use crate::config::Settings;
-use crate::jobs::runner::NotBuiltExecutor;
+use crate::executor::CellExecutor;
+use crate::hardware::runtime::CellRuntime;
 use crate::store::Store;
 
 fn apply_overrides(settings: &mut Settings, bind: Option<String>, data_dir: Option<PathBuf>) {
@@ -47,6 +48,22 @@ fn init_logging() {
     };
 }
 
+/// The daemon with its cell: devices from config.toml (simulated by
+/// default), latched until an operator resets the cell.
+pub async fn start_daemon(settings: Settings) -> anyhow::Result<Application> {
+    let (events, _) = tokio::sync::broadcast::channel(crate::app::EVENT_CAPACITY);
+    let run_dir = settings.server.data_dir.join("run");
+    let cell = Arc::new(
+        CellRuntime::start(&settings, events.clone(), &run_dir)
+            .await
+            .context("cannot start the cell's devices; check [motion], [torch], [scanner] in config.toml")?,
+    );
+    let executor = Arc::new(CellExecutor::new(Arc::new(settings.clone()), cell.clone()));
+    Application::build_with_cell(settings, executor, events, Some(cell))
+        .await
+        .context("cannot start the daemon")
+}
+
 /// Runs the daemon until Ctrl-C or SIGTERM.
 pub fn serve(
     mut settings: Settings,
@@ -57,9 +74,7 @@ pub fn serve(
     apply_overrides(&mut settings, bind, data_dir);
     init_logging();
     runtime()?.block_on(async {
-        let app = Application::build(settings, Arc::new(NotBuiltExecutor))
-            .await
-            .context("cannot start the daemon")?;
+        let app = start_daemon(settings).await?;
         // Before the line below: a SIGTERM right after it stops gracefully.
         let shutdown = shutdown_signal();
         // Tests and scripts read this line to find the port.

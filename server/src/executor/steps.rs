@@ -386,10 +386,22 @@ pub async fn extract(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
         timings.insert("align", ms);
     }
     let report = crate::cli::repair::report_json(&result, &timings);
+    // What the strategy needs of each region: its points (as indices into
+    // the stored clean scan) and the nominal's mean outward normal over it.
+    let regions: Vec<serde_json::Value> = result
+        .damage
+        .regions
+        .iter()
+        .map(|r| {
+            let n = r.mean_nominal_normal;
+            json!({"id": r.id, "mean_outward_normal": [n.x, n.y, n.z], "clean_indices": r.scan_points})
+        })
+        .collect();
     ctx.progress("done", 1.0);
     Ok(StepOutput {
         artifacts: vec![
             artifact("damage", "damage.ply", damage_ply),
+            json_artifact("damage_regions", "damage_regions.json", &json!({"regions": regions}))?,
             json_artifact("report", "report.json", &report)?,
         ],
     })
@@ -420,9 +432,87 @@ fn damage_cloud(result: &ScanToDamage) -> anyhow::Result<Vec<u8>> {
     )
 }
 
-/// `prepare`: the cut, the volumes and both programs, verified on the twin.
-pub async fn prepare(_ctx: &StepContext, _settings: &Settings) -> anyhow::Result<StepOutput> {
-    bail!("the repair strategy and toolpaths (issues #4, #5) are not in this build yet; abort the job")
+#[derive(Deserialize)]
+struct StoredRegion {
+    id: u32,
+    mean_outward_normal: [f64; 3],
+    clean_indices: Vec<usize>,
+}
+
+#[derive(Deserialize)]
+struct StoredRegions {
+    regions: Vec<StoredRegion>,
+}
+
+fn nominal_in_machine(nominal: &TriMesh, machine_from_nominal: &mend_geometry::math::Isometry3) -> TriMesh {
+    TriMesh {
+        vertices: nominal.vertices.iter().map(|p| machine_from_nominal * p).collect(),
+        triangles: nominal.triangles.clone(),
+    }
+}
+
+/// `prepare`: the cut, the prepared part and the deposit volume (thesis
+/// §3.6–3.8), then both programs, proved on the digital twin.
+pub async fn prepare(ctx: &StepContext, settings: &Settings) -> anyhow::Result<StepOutput> {
+    let nominal = load_mesh(ctx, "nominal", settings).await?;
+    let clean_scan = load_cloud(ctx, "clean_scan").await?;
+    let summary = load_json(ctx, "alignment").await?;
+    let machine_from_nominal = alignment_from_json(&summary["final"])?.machine_from_nominal;
+    let stored: StoredRegions = serde_json::from_value(load_json(ctx, "damage_regions").await?)
+        .context("damage_regions.json is not what the extract step writes")?;
+    let mut report = load_json(ctx, "report").await?;
+    if stored.regions.is_empty() {
+        bail!("the extraction found no damage; there is nothing to repair (abort the job)");
+    }
+    let config = settings.strategy.config(&settings.table);
+    let toolpath_config = settings.toolpath_config();
+    let progress = ctx.clone();
+    let job_id = ctx.job_id;
+    let made = spawn_blocking_in_span(move || -> anyhow::Result<(Vec<NewArtifact>, serde_json::Value)> {
+        progress.progress("strategy", 0.1);
+        let started = Instant::now();
+        let nominal_f0 = nominal_in_machine(&nominal, &machine_from_nominal);
+        let regions: Vec<mend_geometry::strategy::RegionInput> = stored
+            .regions
+            .iter()
+            .map(|r| mend_geometry::strategy::RegionInput {
+                id: r.id,
+                points_in_machine: r
+                    .clean_indices
+                    .iter()
+                    .filter_map(|&i| clean_scan.points.get(i).copied())
+                    .collect(),
+                mean_outward_normal: mend_geometry::math::Vector3::from(r.mean_outward_normal),
+            })
+            .collect();
+        let plan = mend_geometry::strategy::plan(&nominal_f0, &regions, &config)?;
+        let strategy_ms = started.elapsed().as_secs_f64() * 1e3;
+        crate::cli::repair::add_plan(&mut report, &plan);
+        let mut artifacts = vec![
+            artifact("prepared", "prepared.stl", stl_bytes(&plan.prepared, "prepared.stl")?),
+            artifact("deposit", "deposit.stl", stl_bytes(&plan.deposit, "deposit.stl")?),
+        ];
+        for r in &plan.regions {
+            let name = format!("deposit_region_{}.stl", r.id);
+            artifacts.push(artifact("deposit_region", &name, stl_bytes(&r.deposit, &name)?));
+        }
+        progress.progress("toolpaths", 0.5);
+        let started = Instant::now();
+        let toolpaths = crate::toolpath_settings::plan_toolpaths(job_id, &plan, &clean_scan, &toolpath_config)?;
+        let toolpath_ms = started.elapsed().as_secs_f64() * 1e3;
+        artifacts.extend(toolpaths.artifacts);
+        report["toolpaths"] = toolpaths.summary;
+        report["verification"] = toolpaths.verification;
+        report["timings_ms"]["strategy"] = json!(strategy_ms);
+        report["timings_ms"]["toolpaths"] = json!(toolpath_ms);
+        Ok((artifacts, report))
+    })
+    .await
+    .context("prepare stopped")??;
+    let (mut artifacts, report) = made;
+    artifacts.push(json_artifact("report", "report.json", &report)?);
+    ctx.progress("done", 1.0);
+    Ok(StepOutput { artifacts })
 }
 
 /// Re-scans the part and compares it with `reference_in_machine`.

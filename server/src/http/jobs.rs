@@ -346,8 +346,10 @@ pub async fn download_artifact(
 pub struct CellStatus {
     /// Jobs with a step running.
     pub running_jobs: Vec<i64>,
-    /// Hardware drivers (issue #7); `none` in this build.
+    /// `sim`, `hardware`, or `none` when the daemon runs without a cell.
     pub hardware: String,
+    /// The devices' latest status (all defaults when there is no cell).
+    pub snapshot: crate::hardware::CellSnapshot,
 }
 
 /// Cell status.
@@ -358,10 +360,39 @@ pub async fn cell_status(
     caller: Caller,
 ) -> Result<Json<CellStatus>, ApiError> {
     caller.require(Role::Viewer)?;
+    let (hardware, snapshot) = match &state.cell {
+        Some(cell) => {
+            let snapshot = cell.snapshot().borrow().clone();
+            (snapshot.kind.clone(), snapshot)
+        }
+        None => ("none".to_owned(), crate::hardware::CellSnapshot::default()),
+    };
     Ok(Json(CellStatus {
         running_jobs: state.runner.running_jobs().await,
-        hardware: "none".into(),
+        hardware,
+        snapshot,
     }))
+}
+
+/// Resets a latched e-stop (after an e-stop, a fault or a restart the cell
+/// stays stopped until an operator resets it). Operator role.
+#[utoipa::path(post, path = "/api/v1/cell/reset", tag = "cell",
+    responses((status = 200, body = CellStatus), (status = 401, body = ErrorBody),
+        (status = 403, body = ErrorBody),
+        (status = 409, description = "the cell cannot be reset (a device is down or in alarm)", body = ErrorBody)))]
+pub async fn cell_reset(
+    State(state): State<AppState>,
+    caller: Caller,
+) -> Result<Json<CellStatus>, ApiError> {
+    caller.require(Role::Operator)?;
+    let Some(cell) = state.cell.clone() else {
+        return Err(ApiError::conflict("this daemon runs without a cell; nothing to reset"));
+    };
+    cell.cell()
+        .reset(&caller.who)
+        .await
+        .map_err(|e| ApiError::conflict(format!("the cell cannot be reset: {e}")))?;
+    cell_status(State(state), caller).await
 }
 
 /// What an e-stop did.

@@ -42,6 +42,9 @@ pub struct AppState {
     pub cors_origins: Arc<Vec<String>>,
     /// MTConnect agent, metrics, webhooks (issue #9).
     pub plant: crate::plant::Plant,
+    /// The cell's devices, when the daemon runs one (`mendcell serve` does;
+    /// API tests with a scripted executor do not).
+    pub cell: Option<Arc<crate::hardware::runtime::CellRuntime>>,
 }
 
 /// Every route: method, path, handler. The router is built from this table
@@ -62,6 +65,7 @@ fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
         ),
         ("GET", "/api/v1/cell/status", get(jobs::cell_status)),
         ("POST", "/api/v1/cell/estop", post(jobs::estop)),
+        ("POST", "/api/v1/cell/reset", post(jobs::cell_reset)),
         ("GET", "/api/v1/events", get(events::events)),
         ("GET", "/api/v1/admin/tokens", get(admin::list_tokens)),
         ("POST", "/api/v1/admin/tokens", post(admin::create_token)),

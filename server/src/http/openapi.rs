@@ -19,6 +19,7 @@ use super::{admin, auth, events, fleet, jobs, metrics, mtconnect, report, webhoo
         jobs::download_artifact,
         jobs::cell_status,
         jobs::estop,
+        jobs::cell_reset,
         events::events,
         admin::list_tokens,
         admin::create_token,
