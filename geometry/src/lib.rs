@@ -18,6 +18,7 @@ pub mod mesh;
 pub mod pipeline;
 pub mod registration;
 pub mod synth;
+pub mod toolpath;
 
 pub use cloud::PointCloud;
 pub use mesh::TriMesh;

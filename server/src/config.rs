@@ -23,6 +23,9 @@ pub struct Settings {
     pub sampling: crate::scan_settings::SamplingSettings,
     pub align: crate::scan_settings::AlignSettings,
     pub damage: crate::scan_settings::DamageSettings,
+    /// Toolpaths and the digital twin (see `toolpath_settings.rs`).
+    pub toolpath: crate::toolpath_settings::ToolpathSettings,
+    pub post: crate::toolpath_settings::PostSettings,
 }
 
 impl Settings {

@@ -15,5 +15,6 @@ pub mod jobs;
 pub mod scan_plan;
 pub mod scan_settings;
 pub mod store;
+pub mod toolpath_settings;
 
 pub use config::Settings;

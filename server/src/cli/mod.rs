@@ -6,6 +6,7 @@ pub mod inspect;
 pub mod repair;
 pub mod serve;
 pub mod synth;
+pub mod toolpath;
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -127,6 +128,11 @@ pub enum Command {
     /// simulated views/view_NN.ply (scanner frame), plan.json and truth.json
     /// (the part's pose, the damage and its missing volume).
     Synth(synth::SynthArgs),
+    /// Plan, post and verify the milling and deposition programs for
+    /// prepared/deposit volumes (issue 5): writes mill.nc, deposit.nc,
+    /// verify.json and verify_mill.ply. Exit status 1 when an input is bad
+    /// or the digital twin refuses the programs.
+    Toolpath(toolpath::ToolpathArgs),
     /// Start the simulated cell (motion controller, PTA bridge, scanner) as
     /// one process the daemon can connect to. (Not in this build yet: issue #7.)
     Sim,
@@ -257,6 +263,7 @@ pub fn main() -> ExitCode {
         ),
         Command::Sim => not_built("sim", 7),
         Command::Synth(args) => report("synth", synth::run(&args, &mut out)),
+        Command::Toolpath(args) => report("toolpath", toolpath::run(&args, &settings, &mut out)),
         Command::Gcode { command } => gcode::run(&command, &mut out),
     }
 }
