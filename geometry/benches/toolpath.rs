@@ -30,7 +30,17 @@ fn bench(c: &mut Criterion) {
         b.iter(|| plan_and_verify(&case.prepared, regions, &case.stock, &cfg).unwrap())
     });
     group.bench_function("verify_only_0.1mm", |b| {
-        b.iter(|| verify_programs(&out.mill_nc, &out.deposit_nc, &case.prepared, regions, &case.stock, &cfg).unwrap())
+        b.iter(|| {
+            verify_programs(
+                &out.mill_nc,
+                &out.deposit_nc,
+                &case.prepared,
+                regions,
+                &case.stock,
+                &cfg,
+            )
+            .unwrap()
+        })
     });
     group.finish();
 }

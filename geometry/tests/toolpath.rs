@@ -4,21 +4,41 @@
 
 use mend_geometry::gcode::{self, Event, MoveKind};
 use mend_geometry::toolpath::cases::{pocket_case, Face, PocketCase, PocketSpec};
-use mend_geometry::toolpath::{plan_and_verify, verify_programs, ToolpathConfig, ToolpathError, ToolpathOutput};
+use mend_geometry::toolpath::{
+    plan_and_verify, verify_programs, ToolpathConfig, ToolpathError, ToolpathOutput,
+};
 
 fn run(case: &PocketCase, cfg: &ToolpathConfig) -> ToolpathOutput {
-    plan_and_verify(&case.prepared, std::slice::from_ref(&case.region), &case.stock, cfg).unwrap()
+    plan_and_verify(
+        &case.prepared,
+        std::slice::from_ref(&case.region),
+        &case.stock,
+        cfg,
+    )
+    .unwrap()
 }
 
 fn assert_bars(name: &str, case: &PocketCase, out: &ToolpathOutput, cfg: &ToolpathConfig) {
     let v = &out.verify;
     println!("{name}: {}", serde_json_like(out));
     assert!(v.failures().is_empty(), "{name}: {:?}", v.failures());
-    assert!(v.mill.max_gouge_mm <= 0.02, "{name}: gouge {}", v.mill.max_gouge_mm);
-    assert!(v.mill.max_leftover_mm <= cfg.mill.step_down_mm, "{name}: leftover {}", v.mill.max_leftover_mm);
+    assert!(
+        v.mill.max_gouge_mm <= 0.02,
+        "{name}: gouge {}",
+        v.mill.max_gouge_mm
+    );
+    assert!(
+        v.mill.max_leftover_mm <= cfg.mill.step_down_mm,
+        "{name}: leftover {}",
+        v.mill.max_leftover_mm
+    );
     assert_eq!(v.mill.collisions, 0, "{name}");
     assert_eq!(v.mill.plunges, 0, "{name}");
-    assert!(v.deposit.coverage >= 0.99, "{name}: coverage {}", v.deposit.coverage);
+    assert!(
+        v.deposit.coverage >= 0.99,
+        "{name}: coverage {}",
+        v.deposit.coverage
+    );
     // The program removes what the scan shows above the prepared part: the
     // pocket less the dent, less the terraces a z-level step leaves.
     let expected = case.pocket_volume_mm3 - case.dent_volume_mm3;
@@ -28,12 +48,18 @@ fn assert_bars(name: &str, case: &PocketCase, out: &ToolpathOutput, cfg: &Toolpa
         "{name}: removed {removed:.1} mm³, expected about {expected:.1}"
     );
     // The beads fill the deposit volume as sampled.
-    assert!((v.deposit.deposit_volume_mm3 - case.pocket_volume_mm3).abs() < 0.03 * case.pocket_volume_mm3);
+    assert!(
+        (v.deposit.deposit_volume_mm3 - case.pocket_volume_mm3).abs()
+            < 0.03 * case.pocket_volume_mm3
+    );
     assert!(v.est_time_s > 0.0 && v.est_time_s.is_finite());
 }
 
 fn serde_json_like(out: &ToolpathOutput) -> String {
-    format!("{:?} mill {:?} deposit {:?}", out.verify, out.mill, out.deposit)
+    format!(
+        "{:?} mill {:?} deposit {:?}",
+        out.verify, out.mill, out.deposit
+    )
 }
 
 #[test]
@@ -57,8 +83,15 @@ fn side_face_pocket_needs_the_table_and_meets_every_bar() {
     assert_bars("side", &case, &out, &cfg);
     // The table pitches to 90° at safe height before anything cuts.
     let lines: Vec<&str> = out.mill_nc.lines().collect();
-    let table = lines.iter().position(|l| l.starts_with("G0 A0 B90")).expect("table move");
-    assert!(lines[table - 1].starts_with("G53 G0 Z"), "{}", lines[table - 1]);
+    let table = lines
+        .iter()
+        .position(|l| l.starts_with("G0 A0 B90"))
+        .expect("table move");
+    assert!(
+        lines[table - 1].starts_with("G53 G0 Z"),
+        "{}",
+        lines[table - 1]
+    );
     assert!(out.deposit_nc.contains("G0 A0 B90"));
 }
 
@@ -69,10 +102,23 @@ fn programs_follow_the_dialect_and_read_back() {
     cfg.job = "job-7".to_owned();
     cfg.post.mill_offset_mm = [10.0, -5.0, 2.0];
     let out = run(&case, &cfg);
-    assert!(out.verify.failures().is_empty(), "{:?}", out.verify.failures());
+    assert!(
+        out.verify.failures().is_empty(),
+        "{:?}",
+        out.verify.failures()
+    );
     let mill = &out.mill_nc;
     assert!(mill.starts_with("(mendcell mill program: job job-7)"));
-    for word in ["G21 G90", "G55", "M110", "T1 M6", "M3 S21000", "(region 1", "M5", "M30"] {
+    for word in [
+        "G21 G90",
+        "G55",
+        "M110",
+        "T1 M6",
+        "M3 S21000",
+        "(region 1",
+        "M5",
+        "M30",
+    ] {
         assert!(mill.contains(word), "mill.nc lacks {word}");
     }
     let dep = &out.deposit_nc;
@@ -85,14 +131,22 @@ fn programs_follow_the_dialect_and_read_back() {
     let tool = cfg.mill_tool().unwrap();
     for m in program.moves() {
         if let Some(f) = m.feed_mm_per_min {
-            assert!(f == tool.feed_mm_per_min || f == tool.plunge_mm_per_min, "line {}: F{f}", m.line);
+            assert!(
+                f == tool.feed_mm_per_min || f == tool.plunge_mm_per_min,
+                "line {}: F{f}",
+                m.line
+            );
         }
     }
     // The fixture offset is applied: program X is machine X - 10, so the
     // machine path is where the twin (reading with the same offsets) found
     // no gouge; the raw numbers are shifted.
     let first_feed = program.moves().find(|m| m.kind == MoveKind::Feed).unwrap();
-    assert!(first_feed.end.x > 130.0 && first_feed.end.x < 170.0, "{:?}", first_feed.end);
+    assert!(
+        first_feed.end.x > 130.0 && first_feed.end.x < 170.0,
+        "{:?}",
+        first_feed.end
+    );
     // Arc-on and arc-off order, as in PROTOCOLS.md.
     let program = gcode::parse_program(dep, &gc).unwrap();
     let codes: Vec<u32> = program
@@ -132,16 +186,40 @@ fn the_twin_catches_a_wrong_fixture_offset_and_thin_beads() {
     // The controller's G55 is 0.1 mm lower than the post assumed.
     let mut low = cfg.clone();
     low.post.mill_offset_mm = [0.0, 0.0, -0.1];
-    let (report, _, _) = verify_programs(&out.mill_nc, &out.deposit_nc, &case.prepared, regions, &case.stock, &low).unwrap();
+    let (report, _, _) = verify_programs(
+        &out.mill_nc,
+        &out.deposit_nc,
+        &case.prepared,
+        regions,
+        &case.stock,
+        &low,
+    )
+    .unwrap();
     assert!(report.mill.max_gouge_mm > 0.09, "{:?}", report.mill);
     assert!(!report.failures().is_empty());
     // Beads half as wide as planned leave gaps.
     let mut thin = cfg.clone();
     thin.deposit.bead_width_mm /= 2.0;
-    let (report, _, _) = verify_programs(&out.mill_nc, &out.deposit_nc, &case.prepared, regions, &case.stock, &thin).unwrap();
+    let (report, _, _) = verify_programs(
+        &out.mill_nc,
+        &out.deposit_nc,
+        &case.prepared,
+        regions,
+        &case.stock,
+        &thin,
+    )
+    .unwrap();
     assert!(report.deposit.coverage < 0.95, "{:?}", report.deposit);
     // Unchanged config: the same programs pass.
-    let (report, cloud, dev) = verify_programs(&out.mill_nc, &out.deposit_nc, &case.prepared, regions, &case.stock, &cfg).unwrap();
+    let (report, cloud, dev) = verify_programs(
+        &out.mill_nc,
+        &out.deposit_nc,
+        &case.prepared,
+        regions,
+        &case.stock,
+        &cfg,
+    )
+    .unwrap();
     assert!(report.failures().is_empty());
     assert_eq!(cloud.len(), dev.len());
     assert!(cloud.len() > 1000);
@@ -169,10 +247,22 @@ fn bad_inputs_get_typed_errors() {
     assert!(matches!(e, ToolpathError::NotFinite { .. }), "{e}");
     let mut deep = cfg.clone();
     deep.mill.step_down_mm = 0.5;
-    let e = plan_and_verify(&case.prepared, std::slice::from_ref(&case.region), &case.stock, &deep).unwrap_err();
+    let e = plan_and_verify(
+        &case.prepared,
+        std::slice::from_ref(&case.region),
+        &case.stock,
+        &deep,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("step_down_mm"), "{e}");
     let mut hot = cfg.clone();
     hot.deposit.arc_current_a = 80.0;
-    let e = plan_and_verify(&case.prepared, std::slice::from_ref(&case.region), &case.stock, &hot).unwrap_err();
+    let e = plan_and_verify(
+        &case.prepared,
+        std::slice::from_ref(&case.region),
+        &case.stock,
+        &hot,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("0 to 63"), "{e}");
 }

@@ -56,7 +56,11 @@ fn run_rs274(rs274: &Path, text: &str) -> Result<Vec<Canon>, String> {
         .filter(|l| !l.trim().is_empty() && l.trim() != "executing")
         .collect();
     if !errors.is_empty() || out.status.code() != Some(0) {
-        return Err(format!("exit {:?}: {}", out.status.code(), errors.join(" | ")));
+        return Err(format!(
+            "exit {:?}: {}",
+            out.status.code(),
+            errors.join(" | ")
+        ));
     }
     let mut g5x = [0.0; 6];
     let mut moves = Vec::new();
@@ -64,13 +68,24 @@ fn run_rs274(rs274: &Path, text: &str) -> Result<Vec<Canon>, String> {
         let Some(open) = line.find('(') else { continue };
         let name = line[..open].split_whitespace().last().unwrap_or("");
         let args = line[open + 1..].trim_end().trim_end_matches(')');
-        let v: Vec<f64> = args.split(',').filter_map(|a| a.trim().parse().ok()).collect();
+        let v: Vec<f64> = args
+            .split(',')
+            .filter_map(|a| a.trim().parse().ok())
+            .collect();
         match name {
-            "USE_LENGTH_UNITS" if args.contains("INCHES") => return Err("switched to inches".into()),
+            "USE_LENGTH_UNITS" if args.contains("INCHES") => {
+                return Err("switched to inches".into())
+            }
             "SET_G5X_OFFSET" if v.len() >= 7 => g5x.copy_from_slice(&v[1..7]),
             "STRAIGHT_TRAVERSE" | "STRAIGHT_FEED" if v.len() >= 5 => moves.push(Canon {
                 rapid: name == "STRAIGHT_TRAVERSE",
-                end: Position::new(v[0] + g5x[0], v[1] + g5x[1], v[2] + g5x[2], v[3] + g5x[3], v[4] + g5x[4]),
+                end: Position::new(
+                    v[0] + g5x[0],
+                    v[1] + g5x[1],
+                    v[2] + g5x[2],
+                    v[3] + g5x[3],
+                    v[4] + g5x[4],
+                ),
             }),
             "ARC_FEED" => return Err("the post emits no arcs".into()),
             _ => {}
@@ -104,9 +119,15 @@ fn drop_standstill(moves: Vec<Canon>) -> Vec<Canon> {
     let mut kept = Vec::new();
     for m in moves {
         let same = last.is_some_and(|p| {
-            [(p.x, m.end.x), (p.y, m.end.y), (p.z, m.end.z), (p.a, m.end.a), (p.b, m.end.b)]
-                .iter()
-                .all(|(a, b)| (a - b).abs() < 1e-6)
+            [
+                (p.x, m.end.x),
+                (p.y, m.end.y),
+                (p.z, m.end.z),
+                (p.a, m.end.a),
+                (p.b, m.end.b),
+            ]
+            .iter()
+            .all(|(a, b)| (a - b).abs() < 1e-6)
         });
         if !same {
             kept.push(m);
@@ -121,7 +142,8 @@ fn drop_standstill(moves: Vec<Canon>) -> Vec<Canon> {
 fn agree(name: &str, text: &str, prefix: &str, cfg: &ToolpathConfig, rs274: &Path) -> usize {
     let theirs = run_rs274(rs274, &format!("{prefix}{}", without_cell_codes(text)))
         .unwrap_or_else(|e| panic!("{name}: rs274 rejected it: {e}"));
-    let ours = gcode::parse_program(text, &cfg.gcode_config()).unwrap_or_else(|e| panic!("{name}: {e}"));
+    let ours =
+        gcode::parse_program(text, &cfg.gcode_config()).unwrap_or_else(|e| panic!("{name}: {e}"));
     let ours: Vec<Canon> = ours
         .moves()
         .map(|m| Canon {
@@ -130,11 +152,28 @@ fn agree(name: &str, text: &str, prefix: &str, cfg: &ToolpathConfig, rs274: &Pat
         })
         .collect();
     let (theirs, ours) = (drop_standstill(theirs), drop_standstill(ours));
-    assert_eq!(ours.len(), theirs.len(), "{name}: {} moves here, {} from rs274", ours.len(), theirs.len());
+    assert_eq!(
+        ours.len(),
+        theirs.len(),
+        "{name}: {} moves here, {} from rs274",
+        ours.len(),
+        theirs.len()
+    );
     for (k, (m, t)) in ours.iter().zip(&theirs).enumerate() {
         assert_eq!(m.rapid, t.rapid, "{name}: move {k}");
-        let d = [(m.end.x, t.end.x), (m.end.y, t.end.y), (m.end.z, t.end.z), (m.end.a, t.end.a), (m.end.b, t.end.b)];
-        assert!(d.iter().all(|(a, b)| (a - b).abs() <= 2e-4), "{name}: move {k}: {:?} vs {:?}", m.end, t.end);
+        let d = [
+            (m.end.x, t.end.x),
+            (m.end.y, t.end.y),
+            (m.end.z, t.end.z),
+            (m.end.a, t.end.a),
+            (m.end.b, t.end.b),
+        ];
+        assert!(
+            d.iter().all(|(a, b)| (a - b).abs() <= 2e-4),
+            "{name}: move {k}: {:?} vs {:?}",
+            m.end,
+            t.end
+        );
     }
     ours.len()
 }
@@ -151,11 +190,32 @@ fn rs274_accepts_and_agrees_with_every_toolpath_program() {
         shifted.post.torch_offset_mm = [-30.0, 2.0, 55.0];
         let prefix = "G10 L2 P2 X12.5 Y-4 Z3.25\nG10 L2 P6 X-30 Y2 Z55\n";
         for (cfg, prefix) in [(ToolpathConfig::default(), ""), (shifted, prefix)] {
-            let out = plan_and_verify(&case.prepared, std::slice::from_ref(&case.region), &case.stock, &cfg)
-                .unwrap_or_else(|e| panic!("{label}: {e}"));
-            assert!(out.verify.failures().is_empty(), "{label}: {:?}", out.verify.failures());
-            compared += agree(&format!("{label} mill.nc"), &out.mill_nc, prefix, &cfg, &rs274);
-            compared += agree(&format!("{label} deposit.nc"), &out.deposit_nc, prefix, &cfg, &rs274);
+            let out = plan_and_verify(
+                &case.prepared,
+                std::slice::from_ref(&case.region),
+                &case.stock,
+                &cfg,
+            )
+            .unwrap_or_else(|e| panic!("{label}: {e}"));
+            assert!(
+                out.verify.failures().is_empty(),
+                "{label}: {:?}",
+                out.verify.failures()
+            );
+            compared += agree(
+                &format!("{label} mill.nc"),
+                &out.mill_nc,
+                prefix,
+                &cfg,
+                &rs274,
+            );
+            compared += agree(
+                &format!("{label} deposit.nc"),
+                &out.deposit_nc,
+                prefix,
+                &cfg,
+                &rs274,
+            );
         }
     }
     assert!(compared > 2000, "only {compared} moves compared");

@@ -67,9 +67,13 @@ pub fn pocket_case(face: Face, spec: &PocketSpec) -> PocketCase {
     let rf = spec.floor_radius_mm;
     let rt = rf + spec.depth_mm * spec.wall_flare_deg.to_radians().tan();
     let zf = h - spec.depth_mm;
-    let angle = |k: usize| std::f64::consts::FRAC_PI_4 + 2.0 * std::f64::consts::PI * (k % N) as f64 / N as f64;
+    let angle = |k: usize| {
+        std::f64::consts::FRAC_PI_4 + 2.0 * std::f64::consts::PI * (k % N) as f64 / N as f64
+    };
     let ring = |r: f64, z: f64| -> Vec<Point3> {
-        (0..N).map(|k| Point3::new(cx + r * angle(k).cos(), cy + r * angle(k).sin(), z)).collect()
+        (0..N)
+            .map(|k| Point3::new(cx + r * angle(k).cos(), cy + r * angle(k).sin(), z))
+            .collect()
     };
     let top = ring(rt, h);
     let floor = ring(rf, zf);
@@ -135,7 +139,10 @@ pub fn pocket_case(face: Face, spec: &PocketSpec) -> PocketCase {
     let n = (w / spec.scan_spacing_mm).round() as usize;
     for j in 0..=n {
         for i in 0..=n {
-            let (x, y) = (x0 + i as f64 * spec.scan_spacing_mm, y0 + j as f64 * spec.scan_spacing_mm);
+            let (x, y) = (
+                x0 + i as f64 * spec.scan_spacing_mm,
+                y0 + j as f64 * spec.scan_spacing_mm,
+            );
             let rho = (x - cx).hypot(y - cy);
             let dent = if rho < spec.dent_radius_mm {
                 spec.dent_depth_mm * (1.0 - (rho / spec.dent_radius_mm).powi(2))
@@ -145,13 +152,18 @@ pub fn pocket_case(face: Face, spec: &PocketSpec) -> PocketCase {
             points.push(Point3::new(x, y, h - dent));
         }
     }
-    let dent_volume_mm3 = std::f64::consts::PI * spec.dent_depth_mm * spec.dent_radius_mm.powi(2) / 2.0;
+    let dent_volume_mm3 =
+        std::f64::consts::PI * spec.dent_depth_mm * spec.dent_radius_mm.powi(2) / 2.0;
 
     // The side case: the same part turned so the pocket faces +y.
     let (home_from_local, axis, a_deg, b_deg) = match face {
         Face::Top => (Isometry3::identity(), Vector3::z(), 0.0, 0.0),
         Face::Side => (
-            crate::kinematics::rotation_about_line(&Point3::new(150.0, 150.0, h / 2.0), &Vector3::x(), -90.0),
+            crate::kinematics::rotation_about_line(
+                &Point3::new(150.0, 150.0, h / 2.0),
+                &Vector3::x(),
+                -90.0,
+            ),
             Vector3::y(),
             0.0,
             90.0,

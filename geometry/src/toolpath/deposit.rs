@@ -9,7 +9,11 @@ use super::grid::{self, Grid};
 use super::{region_grid, Op, PosedRegion, RegionStats, ToolpathConfig, ToolpathError};
 use crate::math::Point3;
 
-pub(crate) fn plan(r: &PosedRegion, cfg: &ToolpathConfig, stats: &mut RegionStats) -> Result<Vec<Op>, ToolpathError> {
+pub(crate) fn plan(
+    r: &PosedRegion,
+    cfg: &ToolpathConfig,
+    stats: &mut RegionStats,
+) -> Result<Vec<Op>, ToolpathError> {
     let dc = &cfg.deposit;
     let post = &cfg.post;
     let w = dc.bead_width_mm;
@@ -34,13 +38,21 @@ pub(crate) fn plan(r: &PosedRegion, cfg: &ToolpathConfig, stats: &mut RegionStat
         return Ok(ops);
     }
     let layers = ((z_max - z_min) / h - 1e-6).ceil().max(1.0) as usize;
-    let roi_top = prepared_top.v.iter().copied().filter(|z| z.is_finite()).fold(z_max, f64::max);
+    let roi_top = prepared_top
+        .v
+        .iter()
+        .copied()
+        .filter(|z| z.is_finite())
+        .fold(z_max, f64::max);
     // Travel height: over the finished deposit and everything near it.
     let z_clear = roi_top.max(z_min + layers as f64 * h) + dc.standoff_mm + dc.clearance_mm;
     let current = post.current_code(dc.arc_current_a)?;
     let gas = post.gas_code(dc.powder_gas_l_per_min)?;
     ops.push(Op::SafeZ);
-    ops.push(Op::Table { a: r.a_deg, b: r.b_deg });
+    ops.push(Op::Table {
+        a: r.a_deg,
+        b: r.b_deg,
+    });
     let pitch = (w * (1.0 - dc.overlap)).max(g.cell);
     let row_step = (pitch / g.cell).floor().max(1.0) as usize;
     for layer in 0..layers {
@@ -66,7 +78,10 @@ pub(crate) fn plan(r: &PosedRegion, cfg: &ToolpathConfig, stats: &mut RegionStat
         }
         paths.extend(raster(&g, &field, row_step, layer % 2 == 1, pitch));
         let z_torch = zb + dc.standoff_mm;
-        ops.push(Op::Comment(format!("layer {} of {layers}: beads {zb:.3} to {zt:.3}", layer + 1)));
+        ops.push(Op::Comment(format!(
+            "layer {} of {layers}: beads {zb:.3} to {zt:.3}",
+            layer + 1
+        )));
         for path in &paths {
             if path.len() < 2 {
                 continue;
@@ -77,20 +92,52 @@ pub(crate) fn plan(r: &PosedRegion, cfg: &ToolpathConfig, stats: &mut RegionStat
             ops.push(Op::Rapid(Point3::new(x, y, z_torch)));
             // Arc-on sequence (thesis §4.4, PROTOCOLS.md): gas set-point and
             // pre-flow, pilot, current set-point, powder, arc.
-            ops.push(Op::Cell { code: post.gas_flow, p: Some(gas), what: "powder-gas flow set-point" });
+            ops.push(Op::Cell {
+                code: post.gas_flow,
+                p: Some(gas),
+                what: "powder-gas flow set-point",
+            });
             ops.push(Op::Dwell(dc.preflow_s));
-            ops.push(Op::Cell { code: post.pilot_on, p: None, what: "pilot arc on" });
-            ops.push(Op::Cell { code: post.arc_current, p: Some(current), what: "arc current set-point" });
-            ops.push(Op::Cell { code: post.powder_on, p: None, what: "powder gas on" });
-            ops.push(Op::Cell { code: post.arc_on, p: None, what: "arc on" });
+            ops.push(Op::Cell {
+                code: post.pilot_on,
+                p: None,
+                what: "pilot arc on",
+            });
+            ops.push(Op::Cell {
+                code: post.arc_current,
+                p: Some(current),
+                what: "arc current set-point",
+            });
+            ops.push(Op::Cell {
+                code: post.powder_on,
+                p: None,
+                what: "powder gas on",
+            });
+            ops.push(Op::Cell {
+                code: post.arc_on,
+                p: None,
+                what: "arc on",
+            });
             for &(x, y) in &path[1..] {
                 ops.push(Op::Feed(Point3::new(x, y, z_torch), dc.feed_mm_per_min));
             }
             // Arc-off sequence: arc, powder, post-flow under the pilot's gas, pilot.
-            ops.push(Op::Cell { code: post.arc_off, p: None, what: "arc off" });
-            ops.push(Op::Cell { code: post.powder_off, p: None, what: "powder gas off" });
+            ops.push(Op::Cell {
+                code: post.arc_off,
+                p: None,
+                what: "arc off",
+            });
+            ops.push(Op::Cell {
+                code: post.powder_off,
+                p: None,
+                what: "powder gas off",
+            });
             ops.push(Op::Dwell(dc.postflow_s));
-            ops.push(Op::Cell { code: post.pilot_off, p: None, what: "pilot arc off" });
+            ops.push(Op::Cell {
+                code: post.pilot_off,
+                p: None,
+                what: "pilot arc off",
+            });
             let (x, y) = path[path.len() - 1];
             ops.push(Op::Rapid(Point3::new(x, y, z_clear)));
         }
@@ -105,7 +152,13 @@ pub(crate) fn plan(r: &PosedRegion, cfg: &ToolpathConfig, stats: &mut RegionStat
 
 /// Raster rows inside `field < 0`, `row_step` samples apart, boustrophedon;
 /// a row joins the previous bead when the step between them stays inside.
-fn raster(g: &Grid, field: &[f64], row_step: usize, along_y: bool, pitch: f64) -> Vec<Vec<(f64, f64)>> {
+fn raster(
+    g: &Grid,
+    field: &[f64],
+    row_step: usize,
+    along_y: bool,
+    pitch: f64,
+) -> Vec<Vec<(f64, f64)>> {
     // Rows along y: run the x-row code on the transposed grid.
     let (tg, tf);
     let (grid, f): (&Grid, &[f64]) = if along_y {
@@ -122,7 +175,8 @@ fn raster(g: &Grid, field: &[f64], row_step: usize, along_y: bool, pitch: f64) -
         (g, field)
     };
     let inside_at = |u: f64, v: f64| -> bool {
-        grid.nearest(u, v).is_some_and(|(i, j)| f[grid.idx(i, j)] < 0.0)
+        grid.nearest(u, v)
+            .is_some_and(|(i, j)| f[grid.idx(i, j)] < 0.0)
     };
     let mut paths: Vec<Vec<(f64, f64)>> = Vec::new();
     let mut reverse = false;
@@ -135,7 +189,11 @@ fn raster(g: &Grid, field: &[f64], row_step: usize, along_y: bool, pitch: f64) -
             segs.reverse();
         }
         for (a, b) in segs {
-            let (s, e) = if reverse { ((b, v), (a, v)) } else { ((a, v), (b, v)) };
+            let (s, e) = if reverse {
+                ((b, v), (a, v))
+            } else {
+                ((a, v), (b, v))
+            };
             let joined = paths.last_mut().is_some_and(|last| {
                 let end = last[last.len() - 1];
                 let gap = (end.0 - s.0).hypot(end.1 - s.1);

@@ -101,7 +101,7 @@ impl Grid {
 }
 
 fn range(origin: f64, cell: f64, n: usize, lo: f64, hi: f64) -> Option<(usize, usize)> {
-    if n == 0 || !(lo <= hi) {
+    if n == 0 || lo.is_nan() || hi.is_nan() || lo > hi {
         return None;
     }
     let a = ((lo - origin) / cell).ceil().max(0.0);
@@ -225,11 +225,20 @@ impl DropCutter {
         }
         let bnx = (((xmax - xmin) / bin).floor() as usize + 1).min(4096);
         let bny = (((ymax - ymin) / bin).floor() as usize + 1).min(4096);
-        let bin = bin.max((xmax - xmin) / bnx as f64).max((ymax - ymin) / bny as f64) + 1e-9;
+        let bin = bin
+            .max((xmax - xmin) / bnx as f64)
+            .max((ymax - ymin) / bny as f64)
+            + 1e-9;
         let mut bins = vec![Vec::new(); bnx * bny];
         for (k, t) in triangles.iter().enumerate() {
-            let (tx0, tx1) = (t[0].x.min(t[1].x).min(t[2].x), t[0].x.max(t[1].x).max(t[2].x));
-            let (ty0, ty1) = (t[0].y.min(t[1].y).min(t[2].y), t[0].y.max(t[1].y).max(t[2].y));
+            let (tx0, tx1) = (
+                t[0].x.min(t[1].x).min(t[2].x),
+                t[0].x.max(t[1].x).max(t[2].x),
+            );
+            let (ty0, ty1) = (
+                t[0].y.min(t[1].y).min(t[2].y),
+                t[0].y.max(t[1].y).max(t[2].y),
+            );
             let i0 = (((tx0 - xmin) / bin) as usize).min(bnx - 1);
             let i1 = (((tx1 - xmin) / bin) as usize).min(bnx - 1);
             let j0 = (((ty0 - ymin) / bin) as usize).min(bny - 1);
@@ -456,7 +465,7 @@ pub(crate) fn contours(grid: &Grid, field: &[f64]) -> Vec<Vec<(f64, f64)>> {
     // Edge ids: horizontal edge (i,j)-(i+1,j) = 2*key, vertical (i,j)-(i,j+1) = 2*key+1.
     let w = nx + 2;
     let key = |i: isize, j: isize, vertical: bool| -> i64 {
-        (((j + 1) * w + (i + 1)) * 2 + i64::from(vertical) as isize) as i64
+        (((j + 1) * w + (i + 1)) * 2 + isize::from(vertical)) as i64
     };
     let point = |i: isize, j: isize, vertical: bool| -> (f64, f64) {
         let (a, b) = if vertical {

@@ -12,7 +12,9 @@
 use rayon::prelude::*;
 
 use super::grid::{self, DropCutter, Grid};
-use super::{region_grid, stock_heights, Op, PosedRegion, RegionStats, ToolpathConfig, ToolpathError};
+use super::{
+    region_grid, stock_heights, Op, PosedRegion, RegionStats, ToolpathConfig, ToolpathError,
+};
 use crate::math::Point3;
 
 /// A sampled drop-cutter height field plus the exact cutter for the path.
@@ -31,7 +33,11 @@ impl Clamp {
             let (x, y) = g.xy(k % nx, k / nx);
             *v = cutter.height(x, y) + lift;
         });
-        Clamp { cutter, lift, field }
+        Clamp {
+            cutter,
+            lift,
+            field,
+        }
     }
 
     fn at(&self, x: f64, y: f64) -> f64 {
@@ -39,7 +45,11 @@ impl Clamp {
     }
 }
 
-pub(crate) fn plan(r: &PosedRegion, cfg: &ToolpathConfig, stats: &mut RegionStats) -> Result<Vec<Op>, ToolpathError> {
+pub(crate) fn plan(
+    r: &PosedRegion,
+    cfg: &ToolpathConfig,
+    stats: &mut RegionStats,
+) -> Result<Vec<Op>, ToolpathError> {
     let tool = cfg.mill_tool()?;
     let mc = &cfg.mill;
     let radius = tool.diameter_mm / 2.0;
@@ -70,7 +80,10 @@ pub(crate) fn plan(r: &PosedRegion, cfg: &ToolpathConfig, stats: &mut RegionStat
         r.id, r.a_deg, r.b_deg
     ))];
     if !(z_top.is_finite() && z_floor.is_finite() && z_top > z_floor) {
-        ops.push(Op::Comment(format!("region {}: no material above the prepared part", r.id)));
+        ops.push(Op::Comment(format!(
+            "region {}: no material above the prepared part",
+            r.id
+        )));
         return Ok(ops);
     }
     let z_clear = roi_top + mc.clearance_mm;
@@ -79,7 +92,12 @@ pub(crate) fn plan(r: &PosedRegion, cfg: &ToolpathConfig, stats: &mut RegionStat
     let levels: Vec<f64> = (1..=levels_n).map(|k| z_top - k as f64 * step).collect();
     stats.mill_levels = levels_n;
 
-    let rough = Clamp::new(&g, &r.prepared, radius + mc.wall_allowance_mm, mc.floor_allowance_mm);
+    let rough = Clamp::new(
+        &g,
+        &r.prepared,
+        radius + mc.wall_allowance_mm,
+        mc.floor_allowance_mm,
+    );
     let finish = Clamp::new(&g, &r.prepared, radius, 0.0);
     // Material at height z that must go: stock above z, prepared below it.
     let material_distance = |z: f64| {
@@ -107,12 +125,24 @@ pub(crate) fn plan(r: &PosedRegion, cfg: &ToolpathConfig, stats: &mut RegionStat
         spacing: cfg.grid_mm,
     };
     ops.push(Op::SafeZ);
-    ops.push(Op::Table { a: r.a_deg, b: r.b_deg });
+    ops.push(Op::Table {
+        a: r.a_deg,
+        b: r.b_deg,
+    });
     ops.push(Op::SpindleOn(tool.rpm));
     let mut last_rough = f64::INFINITY;
-    let row_step = ((mc.step_over_fraction * tool.diameter_mm) / g.cell).floor().max(1.0) as usize;
-    let finish_row_step = ((mc.finish_step_over_fraction * tool.diameter_mm) / g.cell).floor().max(1.0) as usize;
-    let rows = |ops: &mut Vec<Op>, clamp: &Clamp, z: f64, dist: &Grid, row_step: usize, stats: &mut RegionStats| {
+    let row_step = ((mc.step_over_fraction * tool.diameter_mm) / g.cell)
+        .floor()
+        .max(1.0) as usize;
+    let finish_row_step = ((mc.finish_step_over_fraction * tool.diameter_mm) / g.cell)
+        .floor()
+        .max(1.0) as usize;
+    let rows = |ops: &mut Vec<Op>,
+                clamp: &Clamp,
+                z: f64,
+                dist: &Grid,
+                row_step: usize,
+                stats: &mut RegionStats| {
         let field = work_field(clamp, z, dist);
         // Rows from +y to -y, each cut towards +x: the uncut material is
         // on the cutter's right, climb milling with an M3 spindle.
@@ -148,7 +178,9 @@ pub(crate) fn plan(r: &PosedRegion, cfg: &ToolpathConfig, stats: &mut RegionStat
     // roughing keeps the terrace a z-level step leaves on a sloped wall well
     // inside the step-down even where the sampled contour falls a few µm
     // short of the wall.
-    let finish_n = ((z_top - z_floor) / mc.finish_step_down_mm - 1e-9).ceil().max(1.0) as usize;
+    let finish_n = ((z_top - z_floor) / mc.finish_step_down_mm - 1e-9)
+        .ceil()
+        .max(1.0) as usize;
     let finish_levels: Vec<f64> = (1..=finish_n)
         .map(|k| z_top - k as f64 * (z_top - z_floor) / finish_n as f64)
         .collect();
@@ -240,7 +272,11 @@ impl Pass {
             }
             if zr - drop <= target {
                 // Reaches the cut height on this span.
-                let t = if drop > 0.0 { ((zr - target) / drop).clamp(0.0, 1.0) } else { 1.0 };
+                let t = if drop > 0.0 {
+                    ((zr - target) / drop).clamp(0.0, 1.0)
+                } else {
+                    1.0
+                };
                 let (x, y) = (
                     pts[at].0 + (pts[next].0 - pts[at].0) * t,
                     pts[at].1 + (pts[next].1 - pts[at].1) * t,
@@ -284,7 +320,10 @@ fn densify(path: &[(f64, f64)], spacing: f64) -> Vec<(f64, f64)> {
         let n = (dist(w[0], w[1]) / spacing).ceil().max(1.0) as usize;
         for k in 1..=n {
             let t = k as f64 / n as f64;
-            out.push((w[0].0 + (w[1].0 - w[0].0) * t, w[0].1 + (w[1].1 - w[0].1) * t));
+            out.push((
+                w[0].0 + (w[1].0 - w[0].0) * t,
+                w[0].1 + (w[1].1 - w[0].1) * t,
+            ));
         }
     }
     out

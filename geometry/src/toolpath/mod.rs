@@ -239,29 +239,149 @@ impl ToolpathConfig {
         let tool = self.mill_tool()?;
         let checks: [(&'static str, f64, f64, f64, &'static str); 21] = [
             ("toolpath.grid_mm", self.grid_mm, 0.01, 1.0, "0.01 to 1 mm"),
-            ("toolpath.verify_grid_mm", self.verify_grid_mm, 0.01, 0.1, "0.01 to 0.1 mm (the twin's bar)"),
-            ("toolpath.rapid_mm_per_min", self.rapid_mm_per_min, 1.0, 1e6, "a positive rate"),
-            ("toolpath.accel_mm_per_s2", self.accel_mm_per_s2, 1.0, 1e6, "a positive acceleration"),
-            ("toolpath.rotary_rapid_deg_per_min", self.rotary_rapid_deg_per_min, 1.0, 1e6, "a positive rate"),
-            ("toolpath.rotary_accel_deg_per_s2", self.rotary_accel_deg_per_s2, 1.0, 1e6, "a positive acceleration"),
-            ("toolpath.mill.step_down_mm", self.mill.step_down_mm, 0.01, 0.3, "0.01 to 0.3 mm (thesis)"),
-            ("toolpath.mill.finish_step_down_mm", self.mill.finish_step_down_mm, 0.01, self.mill.step_down_mm.max(0.01), "0.01 mm to toolpath.mill.step_down_mm"),
-            ("toolpath.mill.step_over_fraction", self.mill.step_over_fraction, 0.05, 0.4, "0.05 to 0.4 of the diameter"),
-            ("toolpath.mill.finish_step_over_fraction", self.mill.finish_step_over_fraction, 0.05, 0.4, "0.05 to 0.4 of the diameter"),
-            ("toolpath.mill.ramp_angle_deg", self.mill.ramp_angle_deg, 0.5, 30.0, "0.5 to 30 degrees"),
-            ("toolpath.mill.wall_allowance_mm", self.mill.wall_allowance_mm, 0.0, 1.0, "0 to 1 mm"),
-            ("toolpath.mill.floor_allowance_mm", self.mill.floor_allowance_mm, 0.0, 1.0, "0 to 1 mm"),
-            ("toolpath.mill.clearance_mm", self.mill.clearance_mm, 0.5, 100.0, "0.5 to 100 mm"),
-            ("toolpath.tools diameter_mm", tool.diameter_mm, 0.2, 50.0, "0.2 to 50 mm"),
-            ("toolpath.tools feed_mm_per_min", tool.feed_mm_per_min.min(tool.plunge_mm_per_min), 1.0, 1e5, "positive feeds"),
-            ("toolpath.deposit.layer_height_mm", self.deposit.layer_height_mm, 0.05, 10.0, "0.05 to 10 mm"),
-            ("toolpath.deposit.bead_width_mm", self.deposit.bead_width_mm, 0.2, 30.0, "0.2 to 30 mm"),
-            ("toolpath.deposit.overlap", self.deposit.overlap, 0.0, 0.9, "0 to 0.9 of the bead width"),
-            ("toolpath.deposit.feed_mm_per_min", self.deposit.feed_mm_per_min, 1.0, 1e5, "a positive speed"),
-            ("toolpath.deposit.standoff_mm", self.deposit.standoff_mm, 0.0, 100.0, "0 to 100 mm"),
+            (
+                "toolpath.verify_grid_mm",
+                self.verify_grid_mm,
+                0.01,
+                0.1,
+                "0.01 to 0.1 mm (the twin's bar)",
+            ),
+            (
+                "toolpath.rapid_mm_per_min",
+                self.rapid_mm_per_min,
+                1.0,
+                1e6,
+                "a positive rate",
+            ),
+            (
+                "toolpath.accel_mm_per_s2",
+                self.accel_mm_per_s2,
+                1.0,
+                1e6,
+                "a positive acceleration",
+            ),
+            (
+                "toolpath.rotary_rapid_deg_per_min",
+                self.rotary_rapid_deg_per_min,
+                1.0,
+                1e6,
+                "a positive rate",
+            ),
+            (
+                "toolpath.rotary_accel_deg_per_s2",
+                self.rotary_accel_deg_per_s2,
+                1.0,
+                1e6,
+                "a positive acceleration",
+            ),
+            (
+                "toolpath.mill.step_down_mm",
+                self.mill.step_down_mm,
+                0.01,
+                0.3,
+                "0.01 to 0.3 mm (thesis)",
+            ),
+            (
+                "toolpath.mill.finish_step_down_mm",
+                self.mill.finish_step_down_mm,
+                0.01,
+                self.mill.step_down_mm.max(0.01),
+                "0.01 mm to toolpath.mill.step_down_mm",
+            ),
+            (
+                "toolpath.mill.step_over_fraction",
+                self.mill.step_over_fraction,
+                0.05,
+                0.4,
+                "0.05 to 0.4 of the diameter",
+            ),
+            (
+                "toolpath.mill.finish_step_over_fraction",
+                self.mill.finish_step_over_fraction,
+                0.05,
+                0.4,
+                "0.05 to 0.4 of the diameter",
+            ),
+            (
+                "toolpath.mill.ramp_angle_deg",
+                self.mill.ramp_angle_deg,
+                0.5,
+                30.0,
+                "0.5 to 30 degrees",
+            ),
+            (
+                "toolpath.mill.wall_allowance_mm",
+                self.mill.wall_allowance_mm,
+                0.0,
+                1.0,
+                "0 to 1 mm",
+            ),
+            (
+                "toolpath.mill.floor_allowance_mm",
+                self.mill.floor_allowance_mm,
+                0.0,
+                1.0,
+                "0 to 1 mm",
+            ),
+            (
+                "toolpath.mill.clearance_mm",
+                self.mill.clearance_mm,
+                0.5,
+                100.0,
+                "0.5 to 100 mm",
+            ),
+            (
+                "toolpath.tools diameter_mm",
+                tool.diameter_mm,
+                0.2,
+                50.0,
+                "0.2 to 50 mm",
+            ),
+            (
+                "toolpath.tools feed_mm_per_min",
+                tool.feed_mm_per_min.min(tool.plunge_mm_per_min),
+                1.0,
+                1e5,
+                "positive feeds",
+            ),
+            (
+                "toolpath.deposit.layer_height_mm",
+                self.deposit.layer_height_mm,
+                0.05,
+                10.0,
+                "0.05 to 10 mm",
+            ),
+            (
+                "toolpath.deposit.bead_width_mm",
+                self.deposit.bead_width_mm,
+                0.2,
+                30.0,
+                "0.2 to 30 mm",
+            ),
+            (
+                "toolpath.deposit.overlap",
+                self.deposit.overlap,
+                0.0,
+                0.9,
+                "0 to 0.9 of the bead width",
+            ),
+            (
+                "toolpath.deposit.feed_mm_per_min",
+                self.deposit.feed_mm_per_min,
+                1.0,
+                1e5,
+                "a positive speed",
+            ),
+            (
+                "toolpath.deposit.standoff_mm",
+                self.deposit.standoff_mm,
+                0.0,
+                100.0,
+                "0 to 100 mm",
+            ),
         ];
         for (key, value, lo, hi, expected) in checks {
-            if !(value.is_finite() && value >= lo && value <= hi) {
+            if !(value.is_finite() && (lo..=hi).contains(&value)) {
                 return Err(ToolpathError::BadConfig {
                     key,
                     value,
@@ -286,7 +406,8 @@ impl ToolpathConfig {
     /// Interpreter settings that match the post: the fixture offsets.
     pub fn gcode_config(&self) -> GcodeConfig {
         let mut offsets = [Position::ZERO; 6];
-        let set = |slot: &mut Position, o: [f64; 3]| *slot = Position::new(o[0], o[1], o[2], 0.0, 0.0);
+        let set =
+            |slot: &mut Position, o: [f64; 3]| *slot = Position::new(o[0], o[1], o[2], 0.0, 0.0);
         if let Some(k) = post::fixture_index(&self.post.mill_fixture) {
             set(&mut offsets[k], self.post.mill_offset_mm);
         }
@@ -396,7 +517,10 @@ pub(crate) struct PosedRegion {
 
 /// Largest distance a region's height fields reach past its footprint, mm.
 pub(crate) fn region_margin(cfg: &ToolpathConfig) -> f64 {
-    let tool = cfg.mill_tool().map(|t| t.holder_diameter_mm.max(t.diameter_mm) / 2.0).unwrap_or(10.0);
+    let tool = cfg
+        .mill_tool()
+        .map(|t| t.holder_diameter_mm.max(t.diameter_mm) / 2.0)
+        .unwrap_or(10.0);
     tool.max(cfg.deposit.bead_width_mm) + 2.0
 }
 
@@ -408,54 +532,100 @@ pub(crate) fn pose_region(
 ) -> Result<PosedRegion, ToolpathError> {
     let id = region.id;
     if !(region.a_deg.is_finite() && region.b_deg.is_finite()) {
-        return Err(ToolpathError::NotFinite { id, what: "the table angle" });
+        return Err(ToolpathError::NotFinite {
+            id,
+            what: "the table angle",
+        });
     }
     let axis = region.access_axis;
     if !axis.iter().all(|v| v.is_finite()) || axis.norm() < 1e-9 {
-        return Err(ToolpathError::NotFinite { id, what: "the access axis" });
+        return Err(ToolpathError::NotFinite {
+            id,
+            what: "the access axis",
+        });
     }
     if region.deposit.triangles.is_empty() {
-        return Err(ToolpathError::BadDeposit { id, reason: "empty".to_owned() });
+        return Err(ToolpathError::BadDeposit {
+            id,
+            reason: "empty".to_owned(),
+        });
     }
     if !region.deposit.max_index_ok() {
-        return Err(ToolpathError::BadDeposit { id, reason: "indexing vertices it does not have".to_owned() });
+        return Err(ToolpathError::BadDeposit {
+            id,
+            reason: "indexing vertices it does not have".to_owned(),
+        });
     }
-    if !region.deposit.vertices.iter().all(|p| p.coords.iter().all(|v| v.is_finite())) {
-        return Err(ToolpathError::NotFinite { id, what: "a deposit vertex" });
+    if !region
+        .deposit
+        .vertices
+        .iter()
+        .all(|p| p.coords.iter().all(|v| v.is_finite()))
+    {
+        return Err(ToolpathError::NotFinite {
+            id,
+            what: "a deposit vertex",
+        });
     }
     let topology = region.deposit.topology();
     if !topology.is_watertight() {
-        return Err(ToolpathError::BadDeposit { id, reason: format!("not watertight ({topology:?})") });
+        return Err(ToolpathError::BadDeposit {
+            id,
+            reason: format!("not watertight ({topology:?})"),
+        });
     }
     let volume = region.deposit.signed_volume();
     if volume <= 0.0 {
-        return Err(ToolpathError::BadDeposit { id, reason: format!("inside out (volume {volume:.3} mm³)") });
+        return Err(ToolpathError::BadDeposit {
+            id,
+            reason: format!("inside out (volume {volume:.3} mm³)"),
+        });
     }
     let posed_from_home = cfg.table.posed_from_home(region.a_deg, region.b_deg);
     let tool_axis = posed_from_home.rotation * axis.normalize();
     let angle_deg = tool_axis.z.clamp(-1.0, 1.0).acos().to_degrees();
     if angle_deg > 0.5 {
-        return Err(ToolpathError::AxisMismatch { id, a_deg: region.a_deg, b_deg: region.b_deg, angle_deg });
+        return Err(ToolpathError::AxisMismatch {
+            id,
+            a_deg: region.a_deg,
+            b_deg: region.b_deg,
+            angle_deg,
+        });
     }
     // Exactly vertical in the region frame: the residual tilt (< 0.5°) is
     // the table's, not the tool's; we machine along the machine's +z.
     let deposit: Vec<[Point3; 3]> = (0..region.deposit.triangles.len())
         .map(|t| region.deposit.corners(t).map(|p| posed_from_home * p))
         .collect();
-    let mut fp = (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
+    let mut fp = (
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    );
     for p in deposit.iter().flatten() {
         fp = (fp.0.min(p.x), fp.1.min(p.y), fp.2.max(p.x), fp.3.max(p.y));
     }
     let m = region_margin(cfg);
-    let near = |p: &Point3| p.x >= fp.0 - m && p.x <= fp.2 + m && p.y >= fp.1 - m && p.y <= fp.3 + m;
+    let near =
+        |p: &Point3| p.x >= fp.0 - m && p.x <= fp.2 + m && p.y >= fp.1 - m && p.y <= fp.3 + m;
     let mut posed_prepared = Vec::new();
     for t in 0..prepared.triangles.len() {
         let c = prepared.corners(t).map(|p| posed_from_home * p);
         if !c.iter().all(|p| p.coords.iter().all(|v| v.is_finite())) {
-            return Err(ToolpathError::NotFinite { id, what: "a prepared-part vertex" });
+            return Err(ToolpathError::NotFinite {
+                id,
+                what: "a prepared-part vertex",
+            });
         }
-        let (x0, x1) = (c[0].x.min(c[1].x).min(c[2].x), c[0].x.max(c[1].x).max(c[2].x));
-        let (y0, y1) = (c[0].y.min(c[1].y).min(c[2].y), c[0].y.max(c[1].y).max(c[2].y));
+        let (x0, x1) = (
+            c[0].x.min(c[1].x).min(c[2].x),
+            c[0].x.max(c[1].x).max(c[2].x),
+        );
+        let (y0, y1) = (
+            c[0].y.min(c[1].y).min(c[2].y),
+            c[0].y.max(c[1].y).max(c[2].y),
+        );
         if x1 >= fp.0 - m && x0 <= fp.2 + m && y1 >= fp.1 - m && y0 <= fp.3 + m {
             posed_prepared.push(c);
         }
@@ -481,7 +651,11 @@ pub(crate) fn pose_region(
 }
 
 /// A sample grid over the footprint grown by `margin`.
-pub(crate) fn region_grid(r: &PosedRegion, margin: f64, cell: f64) -> Result<grid::Grid, ToolpathError> {
+pub(crate) fn region_grid(
+    r: &PosedRegion,
+    margin: f64,
+    cell: f64,
+) -> Result<grid::Grid, ToolpathError> {
     let (x0, y0) = (r.footprint.0 - margin, r.footprint.1 - margin);
     let nx = ((r.footprint.2 + margin - x0) / cell).ceil() as usize + 1;
     let ny = ((r.footprint.3 + margin - y0) / cell).ceil() as usize + 1;
@@ -495,7 +669,11 @@ pub(crate) fn region_grid(r: &PosedRegion, margin: f64, cell: f64) -> Result<gri
 /// Top of the stock over each sample: highest scan point at the nearest
 /// sample, grown by one sample (a gap in the scan is assumed to be
 /// material: the safe guess for a cutter), never below the prepared part.
-pub(crate) fn stock_heights(g: &grid::Grid, stock: &[Point3], prepared_top: &grid::Grid) -> grid::Grid {
+pub(crate) fn stock_heights(
+    g: &grid::Grid,
+    stock: &[Point3],
+    prepared_top: &grid::Grid,
+) -> grid::Grid {
     let mut raw = g.like(f64::NEG_INFINITY);
     for p in stock {
         if let Some((i, j)) = g.nearest(p.x, p.y) {
@@ -522,14 +700,21 @@ pub(crate) enum Op {
     /// G53 G0 Z safe.
     SafeZ,
     /// G0 A B (at safe Z).
-    Table { a: f64, b: f64 },
+    Table {
+        a: f64,
+        b: f64,
+    },
     Rapid(Point3),
     Feed(Point3, f64),
     Dwell(f64),
     SpindleOn(f64),
     SpindleOff,
     /// One of the cell's M-codes with its P word, and why.
-    Cell { code: u32, p: Option<u32>, what: &'static str },
+    Cell {
+        code: u32,
+        p: Option<u32>,
+        what: &'static str,
+    },
 }
 
 /// Plans, posts and verifies both programs for all regions.
@@ -546,7 +731,11 @@ pub fn plan_and_verify(
     if prepared.triangles.is_empty() || !prepared.max_index_ok() {
         return Err(ToolpathError::EmptyPrepared);
     }
-    if !stock.points.iter().any(|p| p.coords.iter().all(|v| v.is_finite())) {
+    if !stock
+        .points
+        .iter()
+        .any(|p| p.coords.iter().all(|v| v.is_finite()))
+    {
         return Err(ToolpathError::EmptyStock);
     }
     let posed: Vec<PosedRegion> = regions

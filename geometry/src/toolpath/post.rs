@@ -128,7 +128,10 @@ impl PostConfig {
                 });
             }
         }
-        let standard = [("spindle_on", self.spindle_on, [3, 4]), ("spindle_off", self.spindle_off, [5, 5])];
+        let standard = [
+            ("spindle_on", self.spindle_on, [3, 4]),
+            ("spindle_off", self.spindle_off, [5, 5]),
+        ];
         for (key, code, allowed) in standard {
             if !allowed.contains(&code) {
                 return Err(ToolpathError::BadPost {
@@ -145,7 +148,10 @@ impl PostConfig {
                 expected: "M2 or M30",
             });
         }
-        for (key, v) in [("amps_per_code", self.amps_per_code), ("l_per_min_per_code", self.l_per_min_per_code)] {
+        for (key, v) in [
+            ("amps_per_code", self.amps_per_code),
+            ("l_per_min_per_code", self.l_per_min_per_code),
+        ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(ToolpathError::BadPost {
                     key,
@@ -159,12 +165,20 @@ impl PostConfig {
 
     /// The 6-bit arc-current code for `amps` (thesis §4.4).
     pub fn current_code(&self, amps: f64) -> Result<u32, ToolpathError> {
-        six_bit(amps / self.amps_per_code, "toolpath.deposit.arc_current_a", amps)
+        six_bit(
+            amps / self.amps_per_code,
+            "toolpath.deposit.arc_current_a",
+            amps,
+        )
     }
 
     /// The 6-bit powder-gas code for `l_per_min`.
     pub fn gas_code(&self, l_per_min: f64) -> Result<u32, ToolpathError> {
-        six_bit(l_per_min / self.l_per_min_per_code, "toolpath.deposit.powder_gas_l_per_min", l_per_min)
+        six_bit(
+            l_per_min / self.l_per_min_per_code,
+            "toolpath.deposit.powder_gas_l_per_min",
+            l_per_min,
+        )
     }
 }
 
@@ -186,7 +200,11 @@ pub(crate) fn mill_program(ops: &[Op], cfg: &ToolpathConfig) -> Result<String, T
     let tool = cfg.mill_tool()?;
     let p = &cfg.post;
     let mut head = String::new();
-    let _ = writeln!(head, "(mendcell mill program: job {})", comment_text(&cfg.job));
+    let _ = writeln!(
+        head,
+        "(mendcell mill program: job {})",
+        comment_text(&cfg.job)
+    );
     let _ = writeln!(
         head,
         "(tool T{} {} D{:.3} {} flutes, {} rpm, feed {} plunge {} mm/min)",
@@ -199,8 +217,16 @@ pub(crate) fn mill_program(ops: &[Op], cfg: &ToolpathConfig) -> Result<String, T
         tool.plunge_mm_per_min
     );
     let _ = writeln!(head, "G21 G90 G94 G17");
-    let _ = writeln!(head, "{} (milling fixture offset)", p.mill_fixture.trim().to_ascii_uppercase());
-    let _ = writeln!(head, "M{} (clearance unit up: torch out of the way)", p.clearance_up);
+    let _ = writeln!(
+        head,
+        "{} (milling fixture offset)",
+        p.mill_fixture.trim().to_ascii_uppercase()
+    );
+    let _ = writeln!(
+        head,
+        "M{} (clearance unit up: torch out of the way)",
+        p.clearance_up
+    );
     let _ = writeln!(head, "G53 G0 Z{}", num(cfg.safe_z_mm));
     let _ = writeln!(head, "T{} M6", tool.number);
     Ok(body(head, ops, cfg, p.mill_offset_mm, true))
@@ -211,25 +237,54 @@ pub(crate) fn deposit_program(ops: &[Op], cfg: &ToolpathConfig) -> Result<String
     let p = &cfg.post;
     let d = &cfg.deposit;
     let mut head = String::new();
-    let _ = writeln!(head, "(mendcell deposit program: job {})", comment_text(&cfg.job));
+    let _ = writeln!(
+        head,
+        "(mendcell deposit program: job {})",
+        comment_text(&cfg.job)
+    );
     let _ = writeln!(
         head,
         "(PTA: layer {} bead {} overlap {} standoff {} mm, {} A, powder gas {} l/min, {} mm/min)",
-        d.layer_height_mm, d.bead_width_mm, d.overlap, d.standoff_mm, d.arc_current_a, d.powder_gas_l_per_min, d.feed_mm_per_min
+        d.layer_height_mm,
+        d.bead_width_mm,
+        d.overlap,
+        d.standoff_mm,
+        d.arc_current_a,
+        d.powder_gas_l_per_min,
+        d.feed_mm_per_min
     );
     let _ = writeln!(head, "G21 G90 G94 G17");
     let _ = writeln!(head, "G53 G0 Z{}", num(cfg.safe_z_mm));
-    let _ = writeln!(head, "{} (PTA torch fixture offset)", p.torch_fixture.trim().to_ascii_uppercase());
-    let _ = writeln!(head, "M{} (clearance unit down: torch in working position)", p.clearance_down);
+    let _ = writeln!(
+        head,
+        "{} (PTA torch fixture offset)",
+        p.torch_fixture.trim().to_ascii_uppercase()
+    );
+    let _ = writeln!(
+        head,
+        "M{} (clearance unit down: torch in working position)",
+        p.clearance_down
+    );
     Ok(body(head, ops, cfg, p.torch_offset_mm, false))
 }
 
-fn body(mut text: String, ops: &[Op], cfg: &ToolpathConfig, offset: [f64; 3], mill: bool) -> String {
+fn body(
+    mut text: String,
+    ops: &[Op],
+    cfg: &ToolpathConfig,
+    offset: [f64; 3],
+    mill: bool,
+) -> String {
     let p = &cfg.post;
     let mut feed = f64::NAN;
     let mut spindle_on = false;
     let xyz = |q: &crate::math::Point3| {
-        format!("X{} Y{} Z{}", num(q.x - offset[0]), num(q.y - offset[1]), num(q.z - offset[2]))
+        format!(
+            "X{} Y{} Z{}",
+            num(q.x - offset[0]),
+            num(q.y - offset[1]),
+            num(q.z - offset[2])
+        )
     };
     for op in ops {
         match op {
@@ -240,7 +295,12 @@ fn body(mut text: String, ops: &[Op], cfg: &ToolpathConfig, offset: [f64; 3], mi
                 let _ = writeln!(text, "G53 G0 Z{}", num(cfg.safe_z_mm));
             }
             Op::Table { a, b } => {
-                let _ = writeln!(text, "G0 A{} B{} (table to the region's orientation)", num(*a), num(*b));
+                let _ = writeln!(
+                    text,
+                    "G0 A{} B{} (table to the region's orientation)",
+                    num(*a),
+                    num(*b)
+                );
             }
             Op::Rapid(q) => {
                 let _ = writeln!(text, "G0 {}", xyz(q));
@@ -264,7 +324,11 @@ fn body(mut text: String, ops: &[Op], cfg: &ToolpathConfig, offset: [f64; 3], mi
                 spindle_on = false;
                 let _ = writeln!(text, "M{}", p.spindle_off);
             }
-            Op::Cell { code, p: word, what } => match word {
+            Op::Cell {
+                code,
+                p: word,
+                what,
+            } => match word {
                 Some(v) => {
                     let _ = writeln!(text, "M{code} P{v} ({what})");
                 }
@@ -297,6 +361,12 @@ fn num(v: f64) -> String {
 /// Comment text without the characters that end or nest a comment.
 fn comment_text(s: &str) -> String {
     s.chars()
-        .map(|c| if matches!(c, '(' | ')' | ';' | '\n' | '\r') || !c.is_ascii() { '_' } else { c })
+        .map(|c| {
+            if matches!(c, '(' | ')' | ';' | '\n' | '\r') || !c.is_ascii() {
+                '_'
+            } else {
+                c
+            }
+        })
         .collect()
 }

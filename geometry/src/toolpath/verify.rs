@@ -100,7 +100,10 @@ impl VerifyReport {
             f.push(format!("gouge {:.4} mm > 0.02 mm", m.max_gouge_mm));
         }
         if m.max_leftover_mm > m.leftover_bar_mm + 1e-9 {
-            f.push(format!("leftover {:.4} mm > {:.4} mm", m.max_leftover_mm, m.leftover_bar_mm));
+            f.push(format!(
+                "leftover {:.4} mm > {:.4} mm",
+                m.max_leftover_mm, m.leftover_bar_mm
+            ));
         }
         if m.collisions > 0 {
             f.push(format!("{} collisions", m.collisions));
@@ -131,17 +134,22 @@ pub(crate) struct Twin {
 }
 
 fn read(text: &str, program: &'static str, cfg: &ToolpathConfig) -> Result<Program, ToolpathError> {
-    let p = gcode::parse_program(text, &cfg.gcode_config()).map_err(|e| ToolpathError::ReadBack {
-        program,
-        message: e.to_string(),
-    })?;
+    let p =
+        gcode::parse_program(text, &cfg.gcode_config()).map_err(|e| ToolpathError::ReadBack {
+            program,
+            message: e.to_string(),
+        })?;
     Ok(p)
 }
 
 fn moves_of(ev: &Event) -> Result<Vec<CanonicalMove>, ToolpathError> {
     match ev {
-        Event::Move(m) if matches!(m.kind, MoveKind::Arc { .. }) => gcode::flatten_arcs(&[*m], 0.001)
-            .map_err(|e| ToolpathError::ReadBack { program: "", message: e.to_string() }),
+        Event::Move(m) if matches!(m.kind, MoveKind::Arc { .. }) => {
+            gcode::flatten_arcs(&[*m], 0.001).map_err(|e| ToolpathError::ReadBack {
+                program: "",
+                message: e.to_string(),
+            })
+        }
         Event::Move(m) => Ok(vec![*m]),
         _ => Ok(Vec::new()),
     }
@@ -213,7 +221,11 @@ pub(crate) fn summary(p: &Program, cfg: &ToolpathConfig) -> ProgramSummary {
                     None => trapezoid(length, cfg.rapid_mm_per_min, cfg.accel_mm_per_s2),
                 };
                 let rotary_rate = m.feed_mm_per_min.unwrap_or(cfg.rotary_rapid_deg_per_min);
-                let rotary_t = trapezoid(rotary, rotary_rate.min(cfg.rotary_rapid_deg_per_min), cfg.rotary_accel_deg_per_s2);
+                let rotary_t = trapezoid(
+                    rotary,
+                    rotary_rate.min(cfg.rotary_rapid_deg_per_min),
+                    cfg.rotary_accel_deg_per_s2,
+                );
                 s.est_time_s += linear_t.max(rotary_t);
             }
             Event::Dwell { seconds, .. } => s.est_time_s += seconds,
@@ -286,7 +298,10 @@ fn sweep(h: &mut Grid, a: &Point3, b: &Point3, r: f64) -> (f64, f64) {
 /// Highest material within `radius` of (x, y).
 fn max_in_disk(h: &Grid, x: f64, y: f64, radius: f64) -> f64 {
     let mut best = f64::NEG_INFINITY;
-    if let (Some((i0, i1)), Some((j0, j1))) = (h.range_x(x - radius, x + radius), h.range_y(y - radius, y + radius)) {
+    if let (Some((i0, i1)), Some((j0, j1))) = (
+        h.range_x(x - radius, x + radius),
+        h.range_y(y - radius, y + radius),
+    ) {
         for j in j0..=j1 {
             for i in i0..=i1 {
                 let (qx, qy) = h.xy(i, j);
@@ -301,7 +316,11 @@ fn max_in_disk(h: &Grid, x: f64, y: f64, radius: f64) -> f64 {
 
 type MillResult = (MillCheck, PointCloud, Vec<f64>);
 
-fn simulate_mill(p: &Program, regions: &[PosedRegion], cfg: &ToolpathConfig) -> Result<MillResult, ToolpathError> {
+fn simulate_mill(
+    p: &Program,
+    regions: &[PosedRegion],
+    cfg: &ToolpathConfig,
+) -> Result<MillResult, ToolpathError> {
     let tool = cfg.mill_tool()?;
     let r = tool.diameter_mm / 2.0;
     let holder_r = tool.holder_diameter_mm / 2.0;
@@ -335,7 +354,12 @@ fn simulate_mill(p: &Program, regions: &[PosedRegion], cfg: &ToolpathConfig) -> 
             if std::mem::take(&mut first) {
                 m.start = m.end;
             }
-            let before = check.holder_collisions + check.rapid_cuts + check.spindle_off_cuts + check.unsafe_table_moves + check.unplanned_moves + check.plunges;
+            let before = check.holder_collisions
+                + check.rapid_cuts
+                + check.spindle_off_cuts
+                + check.unsafe_table_moves
+                + check.unplanned_moves
+                + check.plunges;
             if table_moves(&m) {
                 if m.start.z.min(m.end.z) < safe {
                     check.unsafe_table_moves += 1;
@@ -372,7 +396,12 @@ fn simulate_mill(p: &Program, regions: &[PosedRegion], cfg: &ToolpathConfig) -> 
             if !matched && m.start.z.min(m.end.z) < safe {
                 check.unplanned_moves += 1;
             }
-            let after = check.holder_collisions + check.rapid_cuts + check.spindle_off_cuts + check.unsafe_table_moves + check.unplanned_moves + check.plunges;
+            let after = check.holder_collisions
+                + check.rapid_cuts
+                + check.spindle_off_cuts
+                + check.unsafe_table_moves
+                + check.unplanned_moves
+                + check.plunges;
             if after > before && check.problem_lines.len() < 20 {
                 check.problem_lines.push(m.line);
             }
@@ -435,7 +464,11 @@ struct DepositSim<'a> {
     beads: Vec<Vec<(f64, f64)>>,
 }
 
-fn simulate_deposit(p: &Program, regions: &[PosedRegion], cfg: &ToolpathConfig) -> Result<DepositCheck, ToolpathError> {
+fn simulate_deposit(
+    p: &Program,
+    regions: &[PosedRegion],
+    cfg: &ToolpathConfig,
+) -> Result<DepositCheck, ToolpathError> {
     let dc = &cfg.deposit;
     let half = dc.bead_width_mm / 2.0;
     let mut sims = Vec::new();
@@ -445,7 +478,13 @@ fn simulate_deposit(p: &Program, regions: &[PosedRegion], cfg: &ToolpathConfig) 
         let (a_top, a_bottom) = grid::zbuffer(&g, &region.deposit);
         let n = g.v.len();
         let a: Vec<(f64, f64)> = (0..n)
-            .map(|k| if a_top.v[k].is_finite() { (a_bottom.v[k], a_top.v[k]) } else { (0.0, 0.0) })
+            .map(|k| {
+                if a_top.v[k].is_finite() {
+                    (a_bottom.v[k], a_top.v[k])
+                } else {
+                    (0.0, 0.0)
+                }
+            })
             .collect();
         // Beads count as overfill above the deposit volume where there is
         // one, above the prepared part elsewhere.
@@ -458,7 +497,13 @@ fn simulate_deposit(p: &Program, regions: &[PosedRegion], cfg: &ToolpathConfig) 
                 }
             })
             .collect();
-        sims.push(DepositSim { region, beads: vec![Vec::new(); n], g, base, a });
+        sims.push(DepositSim {
+            region,
+            beads: vec![Vec::new(); n],
+            g,
+            base,
+            a,
+        });
     }
     let mut check = DepositCheck::default();
     let safe = cfg.safe_z_mm - 0.01;
@@ -490,7 +535,13 @@ fn simulate_deposit(p: &Program, regions: &[PosedRegion], cfg: &ToolpathConfig) 
                 matched = true;
                 if arc && m.kind != MoveKind::Rapid {
                     let zb = (m.start.z + m.end.z) / 2.0 - dc.standoff_mm;
-                    stamp_bead(sim, &m.start.xyz(), &m.end.xyz(), half, (zb, zb + dc.layer_height_mm));
+                    stamp_bead(
+                        sim,
+                        &m.start.xyz(),
+                        &m.end.xyz(),
+                        half,
+                        (zb, zb + dc.layer_height_mm),
+                    );
                 }
             }
             if !matched && m.start.z.min(m.end.z) < safe {
@@ -513,7 +564,11 @@ fn simulate_deposit(p: &Program, regions: &[PosedRegion], cfg: &ToolpathConfig) 
             for &(b0, b1) in &beads {
                 all += b1 - b0;
                 covered += (b1.min(hi) - b0.max(lo)).max(0.0);
-                let base = if sim.base[k].is_finite() { sim.base[k] } else { f64::NEG_INFINITY };
+                let base = if sim.base[k].is_finite() {
+                    sim.base[k]
+                } else {
+                    f64::NEG_INFINITY
+                };
                 over += (b1 - b0.max(base)).max(0.0);
             }
             a_covered += covered * area;
@@ -522,7 +577,11 @@ fn simulate_deposit(p: &Program, regions: &[PosedRegion], cfg: &ToolpathConfig) 
         }
     }
     check.deposit_volume_mm3 = a_total;
-    check.coverage = if a_total > 0.0 { a_covered / a_total } else { 1.0 };
+    check.coverage = if a_total > 0.0 {
+        a_covered / a_total
+    } else {
+        1.0
+    };
     Ok(check)
 }
 
@@ -539,12 +598,19 @@ fn stamp_bead(sim: &mut DepositSim, a: &Point3, b: &Point3, half: f64, band: (f6
     for j in j0..=j1 {
         for i in i0..=i1 {
             let (qx, qy) = g.xy(i, j);
-            let t = if len2 > 0.0 { (((qx - a.x) * dx + (qy - a.y) * dy) / len2).clamp(0.0, 1.0) } else { 0.0 };
+            let t = if len2 > 0.0 {
+                (((qx - a.x) * dx + (qy - a.y) * dy) / len2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
             let (px, py) = (a.x + dx * t, a.y + dy * t);
             if (qx - px).powi(2) + (qy - py).powi(2) <= half * half {
                 let k = g.idx(i, j);
                 let list = &mut sim.beads[k];
-                if !list.iter().any(|&(l, h)| (l - band.0).abs() < 1e-6 && (h - band.1).abs() < 1e-6) {
+                if !list
+                    .iter()
+                    .any(|&(l, h)| (l - band.0).abs() < 1e-6 && (h - band.1).abs() < 1e-6)
+                {
                     list.push(band);
                 }
             }

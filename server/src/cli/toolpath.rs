@@ -25,7 +25,11 @@ pub struct ToolpathArgs {
     /// One region: ID:A:B:AXx,AXy,AXz:DEPOSIT.stl (table yaw A and pitch B
     /// in degrees, the access axis part→tool at home, the deposit volume as
     /// a closed STL). Repeat for several regions.
-    #[arg(long = "region", value_name = "ID:A:B:AX:FILE", required_unless_present = "demo")]
+    #[arg(
+        long = "region",
+        value_name = "ID:A:B:AX:FILE",
+        required_unless_present = "demo"
+    )]
     pub regions: Vec<String>,
     /// The stock: the cleaned scan (PLY, F0 at home, mm).
     #[arg(long, value_name = "STOCK.ply", required_unless_present = "demo")]
@@ -49,9 +53,15 @@ pub fn parse_region_arg(arg: &str) -> anyhow::Result<(u32, f64, f64, Vector3, Pa
     let [id, a, b, axis, file] = parts[..] else {
         bail!("--region {arg:?}: expected ID:A:B:AXx,AXy,AXz:DEPOSIT.stl, e.g. 1:0:90:0,1,0:deposit_1.stl");
     };
-    let id: u32 = id.trim().parse().with_context(|| format!("--region {arg:?}: ID {id:?} is not a whole number"))?;
+    let id: u32 = id
+        .trim()
+        .parse()
+        .with_context(|| format!("--region {arg:?}: ID {id:?} is not a whole number"))?;
     let num = |s: &str, what: &str| -> anyhow::Result<f64> {
-        let v: f64 = s.trim().parse().with_context(|| format!("--region {arg:?}: {what} {s:?} is not a number"))?;
+        let v: f64 = s
+            .trim()
+            .parse()
+            .with_context(|| format!("--region {arg:?}: {what} {s:?} is not a number"))?;
         if !v.is_finite() {
             bail!("--region {arg:?}: {what} must be finite");
         }
@@ -77,7 +87,8 @@ fn read_mesh(path: &Path, settings: &Settings) -> anyhow::Result<TriMesh> {
 
 /// Runs `mendcell toolpath`.
 pub fn run(args: &ToolpathArgs, settings: &Settings, out: &mut dyn Write) -> anyhow::Result<()> {
-    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
     let (prepared, regions, stock) = if let Some(face) = &args.demo {
         let face = match face.as_str() {
             "top" => Face::Top,
@@ -86,12 +97,21 @@ pub fn run(args: &ToolpathArgs, settings: &Settings, out: &mut dyn Write) -> any
         };
         let case = pocket_case(face, &PocketSpec::default());
         let stl = |name: &str, m: &TriMesh| -> anyhow::Result<()> {
-            mend_geometry::io::stl::write_stl_file(&args.out.join(name), m, mend_geometry::io::stl::StlFormat::Binary)?;
+            mend_geometry::io::stl::write_stl_file(
+                &args.out.join(name),
+                m,
+                mend_geometry::io::stl::StlFormat::Binary,
+            )?;
             Ok(())
         };
         stl("prepared.stl", &case.prepared)?;
         stl("deposit_1.stl", &case.region.deposit)?;
-        write_ply_file(&args.out.join("stock.ply"), &case.stock, &[], &PlyWriteOptions::default())?;
+        write_ply_file(
+            &args.out.join("stock.ply"),
+            &case.stock,
+            &[],
+            &PlyWriteOptions::default(),
+        )?;
         (case.prepared, vec![case.region], case.stock)
     } else {
         let (Some(prepared), Some(stock)) = (&args.prepared, &args.stock) else {
@@ -100,12 +120,23 @@ pub fn run(args: &ToolpathArgs, settings: &Settings, out: &mut dyn Write) -> any
         if args.regions.is_empty() {
             bail!("toolpath needs at least one --region ID:A:B:AXx,AXy,AXz:DEPOSIT.stl");
         }
+        // Every argument is checked before any file is read.
+        let parsed = args
+            .regions
+            .iter()
+            .map(|a| parse_region_arg(a))
+            .collect::<anyhow::Result<Vec<_>>>()?;
         let prepared = read_mesh(prepared, settings)?;
         let mut regions = Vec::new();
-        for arg in &args.regions {
-            let (id, a_deg, b_deg, access_axis, file) = parse_region_arg(arg)?;
+        for (id, a_deg, b_deg, access_axis, file) in parsed {
             let deposit = read_mesh(&file, settings)?;
-            regions.push(ToolpathRegion { id, a_deg, b_deg, access_axis, deposit });
+            regions.push(ToolpathRegion {
+                id,
+                a_deg,
+                b_deg,
+                access_axis,
+                deposit,
+            });
         }
         let stock: PointCloud = mend_geometry::io::read_point_cloud_file(stock)?;
         (prepared, regions, stock)
@@ -142,7 +173,11 @@ pub fn run(args: &ToolpathArgs, settings: &Settings, out: &mut dyn Write) -> any
             args.out.join("verify.json").display()
         );
     }
-    writeln!(out, "wrote mill.nc, deposit.nc, verify.json, verify_mill.ply to {}", args.out.display())?;
+    writeln!(
+        out,
+        "wrote mill.nc, deposit.nc, verify.json, verify_mill.ply to {}",
+        args.out.display()
+    )?;
     Ok(())
 }
 
@@ -150,11 +185,15 @@ pub fn run(args: &ToolpathArgs, settings: &Settings, out: &mut dyn Write) -> any
 /// in µm as the int property `deviation_um`).
 pub fn write_outputs(dir: &Path, result: &ToolpathOutput) -> anyhow::Result<()> {
     let write = |name: &str, text: &str| -> anyhow::Result<()> {
-        std::fs::write(dir.join(name), text).with_context(|| format!("cannot write {}", dir.join(name).display()))
+        std::fs::write(dir.join(name), text)
+            .with_context(|| format!("cannot write {}", dir.join(name).display()))
     };
     write("mill.nc", &result.mill_nc)?;
     write("deposit.nc", &result.deposit_nc)?;
-    write("verify.json", &(serde_json::to_string_pretty(&result.verify)? + "\n"))?;
+    write(
+        "verify.json",
+        &(serde_json::to_string_pretty(&result.verify)? + "\n"),
+    )?;
     let deviation: Vec<i32> = result
         .verify_deviation_mm
         .iter()
@@ -165,6 +204,11 @@ pub fn write_outputs(dir: &Path, result: &ToolpathOutput) -> anyhow::Result<()> 
         extra_int_properties: vec![("deviation_um".to_owned(), deviation)],
         ..PlyWriteOptions::default()
     };
-    write_ply_file(&dir.join("verify_mill.ply"), &result.verify_cloud, &[], &options)?;
+    write_ply_file(
+        &dir.join("verify_mill.ply"),
+        &result.verify_cloud,
+        &[],
+        &options,
+    )?;
     Ok(())
 }
