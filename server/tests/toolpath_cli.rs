@@ -45,6 +45,12 @@ fn demo_case_then_the_same_inputs_from_files_give_verified_programs() {
     }
     assert!(json["est_time_s"].as_f64().unwrap() > 0.0);
     assert!(json["deposit"]["coverage"].as_f64().unwrap() >= 0.99);
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(demo.join("toolpath_report.json")).unwrap())
+            .unwrap();
+    assert_eq!(report["toolpaths"]["mill"]["file"], "mill.nc");
+    assert!(report["toolpaths"]["deposit"]["moves"].as_u64().unwrap() > 100);
+    assert_eq!(report["verification"], json);
     let mill = std::fs::read_to_string(demo.join("mill.nc")).unwrap();
     assert!(mill.contains("job job-3"));
 

@@ -187,6 +187,14 @@ pub(crate) fn zbuffer(grid: &Grid, triangles: &[[Point3; 3]]) -> (Grid, Grid) {
 /// drop-cutter, e.g. OpenCAMLib's `CylCutter`).
 pub(crate) struct DropCutter {
     triangles: Vec<[Point3; 3]>,
+    /// First bin (i, j) each triangle's box covers: a query visiting
+    /// several bins tests a triangle only in the first of them it shares
+    /// with the triangle, so no triangle is tested twice.
+    first_bin: Vec<(usize, usize)>,
+    /// Per triangle: xy box and highest z, for cheap rejection.
+    boxes: Vec<[f64; 5]>,
+    /// Triangle indices per bin, highest first: a query stops reading a bin
+    /// at the first triangle that cannot lift the cutter higher.
     bins: Vec<Vec<u32>>,
     bx0: f64,
     by0: f64,
@@ -214,6 +222,8 @@ impl DropCutter {
         if triangles.is_empty() {
             return DropCutter {
                 triangles,
+                first_bin: Vec::new(),
+                boxes: Vec::new(),
                 bins: Vec::new(),
                 bx0: 0.0,
                 by0: 0.0,
@@ -230,6 +240,19 @@ impl DropCutter {
             .max((ymax - ymin) / bny as f64)
             + 1e-9;
         let mut bins = vec![Vec::new(); bnx * bny];
+        let mut first_bin = Vec::with_capacity(triangles.len());
+        let boxes: Vec<[f64; 5]> = triangles
+            .iter()
+            .map(|t| {
+                [
+                    t[0].x.min(t[1].x).min(t[2].x),
+                    t[0].y.min(t[1].y).min(t[2].y),
+                    t[0].x.max(t[1].x).max(t[2].x),
+                    t[0].y.max(t[1].y).max(t[2].y),
+                    t[0].z.max(t[1].z).max(t[2].z),
+                ]
+            })
+            .collect();
         for (k, t) in triangles.iter().enumerate() {
             let (tx0, tx1) = (
                 t[0].x.min(t[1].x).min(t[2].x),
@@ -243,14 +266,20 @@ impl DropCutter {
             let i1 = (((tx1 - xmin) / bin) as usize).min(bnx - 1);
             let j0 = (((ty0 - ymin) / bin) as usize).min(bny - 1);
             let j1 = (((ty1 - ymin) / bin) as usize).min(bny - 1);
+            first_bin.push((i0, j0));
             for j in j0..=j1 {
                 for i in i0..=i1 {
                     bins[j * bnx + i].push(k as u32);
                 }
             }
         }
+        for list in &mut bins {
+            list.sort_by(|&a, &b| boxes[b as usize][4].total_cmp(&boxes[a as usize][4]));
+        }
         DropCutter {
             triangles,
+            first_bin,
+            boxes,
             bins,
             bx0: xmin,
             by0: ymin,
@@ -279,16 +308,19 @@ impl DropCutter {
         let j0 = fj0.max(0.0) as usize;
         let i1 = (fi1 as usize).min(self.bnx - 1);
         let j1 = (fj1 as usize).min(self.bny - 1);
-        let single_bin = i0 == i1 && j0 == j1;
-        let mut seen: Vec<u32> = Vec::new();
         for j in j0..=j1 {
             for i in i0..=i1 {
                 for &k in &self.bins[j * self.bnx + i] {
-                    if !single_bin {
-                        if seen.contains(&k) {
-                            continue;
-                        }
-                        seen.push(k);
+                    let bx = &self.boxes[k as usize];
+                    if bx[4] <= best {
+                        break; // sorted: nothing further in this bin is higher
+                    }
+                    if bx[0] > x + r || bx[2] < x - r || bx[1] > y + r || bx[3] < y - r {
+                        continue;
+                    }
+                    let (ti, tj) = self.first_bin[k as usize];
+                    if (ti.max(i0), tj.max(j0)) != (i, j) {
+                        continue;
                     }
                     let z = disk_max_on_triangle(&self.triangles[k as usize], x, y, r);
                     if z > best {

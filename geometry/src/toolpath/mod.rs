@@ -724,6 +724,37 @@ pub fn plan_and_verify(
     stock: &PointCloud,
     cfg: &ToolpathConfig,
 ) -> Result<ToolpathOutput, ToolpathError> {
+    let planned = plan_programs(prepared, regions, stock, cfg)?;
+    let twin = verify::verify(&planned.mill_nc, &planned.deposit_nc, &planned.posed, cfg)?;
+    Ok(ToolpathOutput {
+        mill_nc: planned.mill_nc,
+        deposit_nc: planned.deposit_nc,
+        verify: twin.report,
+        verify_cloud: twin.cloud,
+        verify_deviation_mm: twin.deviation_mm,
+        mill: twin.mill_summary,
+        deposit: twin.deposit_summary,
+        regions: planned.regions,
+    })
+}
+
+/// Both programs, planned and posted, not yet verified.
+#[derive(Debug, Clone)]
+pub struct PlannedPrograms {
+    pub mill_nc: String,
+    pub deposit_nc: String,
+    pub regions: Vec<RegionStats>,
+    posed: Vec<PosedRegion>,
+}
+
+/// Plans and posts both programs without the twin (the benchmark's
+/// "both toolpaths"; [`plan_and_verify`] is this plus [`verify_programs`]).
+pub fn plan_programs(
+    prepared: &TriMesh,
+    regions: &[ToolpathRegion],
+    stock: &PointCloud,
+    cfg: &ToolpathConfig,
+) -> Result<PlannedPrograms, ToolpathError> {
     cfg.validate()?;
     if regions.is_empty() {
         return Err(ToolpathError::NoRegions);
@@ -758,16 +789,11 @@ pub fn plan_and_verify(
     }
     let mill_nc = post::mill_program(&mill_ops, cfg)?;
     let deposit_nc = post::deposit_program(&deposit_ops, cfg)?;
-    let twin = verify::verify(&mill_nc, &deposit_nc, &posed, cfg)?;
-    Ok(ToolpathOutput {
+    Ok(PlannedPrograms {
         mill_nc,
         deposit_nc,
-        verify: twin.report,
-        verify_cloud: twin.cloud,
-        verify_deviation_mm: twin.deviation_mm,
-        mill: twin.mill_summary,
-        deposit: twin.deposit_summary,
         regions: stats,
+        posed,
     })
 }
 

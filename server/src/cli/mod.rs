@@ -130,7 +130,8 @@ pub enum Command {
     Synth(synth::SynthArgs),
     /// Plan, post and verify the milling and deposition programs for
     /// prepared/deposit volumes (issue 5): writes mill.nc, deposit.nc,
-    /// verify.json and verify_mill.ply. Exit status 1 when an input is bad
+    /// verify.json, verify_mill.ply and toolpath_report.json (the
+    /// report.json fragment). Exit status 1 when an input is bad
     /// or the digital twin refuses the programs.
     Toolpath(toolpath::ToolpathArgs),
     /// Start the simulated cell (motion controller, PTA bridge, scanner) as

@@ -212,3 +212,24 @@ pub fn write_outputs(dir: &Path, result: &ToolpathOutput) -> anyhow::Result<()> 
     )?;
     Ok(())
 }
+
+/// The report.json fragment of issue 5 for `mendcell repair` and the
+/// daemon: `{"toolpaths": {"mill": {"file", "moves", "length_mm",
+/// "est_time_s"}, "deposit": {...}}, "verification": verify.json}`.
+pub fn report_json(result: &ToolpathOutput) -> serde_json::Value {
+    let program = |file: &str, s: &mend_geometry::toolpath::ProgramSummary| {
+        serde_json::json!({
+            "file": file,
+            "moves": s.moves,
+            "length_mm": s.length_mm,
+            "est_time_s": s.est_time_s,
+        })
+    };
+    serde_json::json!({
+        "toolpaths": {
+            "mill": program("mill.nc", &result.mill),
+            "deposit": program("deposit.nc", &result.deposit),
+        },
+        "verification": result.verify,
+    })
+}
