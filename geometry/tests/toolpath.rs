@@ -98,8 +98,10 @@ fn side_face_pocket_needs_the_table_and_meets_every_bar() {
 #[test]
 fn programs_follow_the_dialect_and_read_back() {
     let case = pocket_case(Face::Top, &PocketSpec::default());
-    let mut cfg = ToolpathConfig::default();
-    cfg.job = "job-7".to_owned();
+    let mut cfg = ToolpathConfig {
+        job: "job-7".to_owned(),
+        ..ToolpathConfig::default()
+    };
     cfg.post.mill_offset_mm = [10.0, -5.0, 2.0];
     let out = run(&case, &cfg);
     assert!(

@@ -63,12 +63,11 @@ pub(crate) fn plan(
     let mut z_top = f64::NEG_INFINITY;
     let mut z_floor = f64::INFINITY;
     let mut roi_top = f64::NEG_INFINITY;
-    for k in 0..g.v.len() {
-        let (s, p) = (stock.v[k], prepared_top.v[k]);
+    for ((&s, &p), &inside) in stock.v.iter().zip(&prepared_top.v).zip(&footprint) {
         if s.is_finite() {
             roi_top = roi_top.max(s);
         }
-        if footprint[k] && p.is_finite() {
+        if inside && p.is_finite() {
             z_floor = z_floor.min(p);
             if s > p + 0.01 {
                 z_top = z_top.max(s);
