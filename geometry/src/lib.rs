@@ -19,6 +19,7 @@ pub mod pipeline;
 pub mod registration;
 pub mod strategy;
 pub mod synth;
+pub mod toolpath;
 
 pub use cloud::PointCloud;
 pub use mesh::TriMesh;

@@ -38,6 +38,9 @@ pub struct Settings {
     pub metrics: crate::plant_settings::MetricsSettings,
     pub fleet: crate::plant_settings::FleetSettings,
     pub strategy: crate::strategy_settings::StrategySettings,
+    /// Toolpaths and the digital twin (see `toolpath_settings.rs`).
+    pub toolpath: crate::toolpath_settings::ToolpathSettings,
+    pub post: crate::toolpath_settings::PostSettings,
 }
 
 impl Settings {

@@ -20,5 +20,6 @@ pub mod scan_settings;
 pub mod store;
 pub mod webhooks;
 pub mod strategy_settings;
+pub mod toolpath_settings;
 
 pub use config::Settings;

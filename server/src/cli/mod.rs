@@ -7,6 +7,7 @@ pub mod inspect;
 pub mod repair;
 pub mod serve;
 pub mod synth;
+pub mod toolpath;
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -133,6 +134,12 @@ pub enum Command {
         #[command(subcommand)]
         command: bench::BenchCommand,
     },
+    /// Plan, post and verify the milling and deposition programs for
+    /// prepared/deposit volumes (issue 5): writes mill.nc, deposit.nc,
+    /// verify.json, verify_mill.ply and toolpath_report.json (the
+    /// report.json fragment). Exit status 1 when an input is bad
+    /// or the digital twin refuses the programs.
+    Toolpath(toolpath::ToolpathArgs),
     /// Start the simulated cell (motion controller, PTA bridge, scanner) as
     /// one process the daemon can connect to. (Not in this build yet: issue #7.)
     Sim,
@@ -264,6 +271,7 @@ pub fn main() -> ExitCode {
         Command::Sim => not_built("sim", 7),
         Command::Bench { command } => report("bench", bench::run(&command, &settings, &mut out)),
         Command::Synth(args) => report("synth", synth::run(&args, &mut out)),
+        Command::Toolpath(args) => report("toolpath", toolpath::run(&args, &settings, &mut out)),
         Command::Gcode { command } => gcode::run(&command, &mut out),
     }
 }

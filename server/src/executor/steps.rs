@@ -465,9 +465,9 @@ pub async fn prepare(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
         bail!("the extraction found no damage; there is nothing to repair (abort the job)");
     }
     let config = settings.strategy.config(&settings.table);
-    let toolpath_config = settings.toolpath_config();
+    let toolpath_config =
+        crate::toolpath_settings::toolpath_config(settings, &format!("job-{}", ctx.job_id));
     let progress = ctx.clone();
-    let job_id = ctx.job_id;
     let made = spawn_blocking_in_span(move || -> anyhow::Result<(Vec<NewArtifact>, serde_json::Value)> {
         progress.progress("strategy", 0.1);
         let started = Instant::now();
@@ -498,11 +498,57 @@ pub async fn prepare(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
         }
         progress.progress("toolpaths", 0.5);
         let started = Instant::now();
-        let toolpaths = crate::toolpath_settings::plan_toolpaths(job_id, &plan, &clean_scan, &toolpath_config)?;
+        let regions: Vec<mend_geometry::toolpath::ToolpathRegion> = plan
+            .regions
+            .iter()
+            .map(|r| mend_geometry::toolpath::ToolpathRegion {
+                id: r.id,
+                a_deg: r.a_deg,
+                b_deg: r.b_deg,
+                access_axis: r.access_axis,
+                deposit: r.deposit.clone(),
+            })
+            .collect();
+        let toolpaths = mend_geometry::toolpath::plan_and_verify(
+            &plan.prepared,
+            &regions,
+            &clean_scan,
+            &toolpath_config,
+        )?;
         let toolpath_ms = started.elapsed().as_secs_f64() * 1e3;
-        artifacts.extend(toolpaths.artifacts);
-        report["toolpaths"] = toolpaths.summary;
-        report["verification"] = toolpaths.verification;
+        // The twin proves the programs before anything moves: a program it
+        // refuses never reaches the cell.
+        let failures = toolpaths.verify.failures();
+        if !failures.is_empty() {
+            bail!(
+                "the digital twin refuses the programs: {}; check [toolpath] in config.toml",
+                failures.join("; ")
+            );
+        }
+        let fragment = crate::cli::toolpath::report_json(&toolpaths);
+        report["toolpaths"] = fragment["toolpaths"].clone();
+        report["verification"] = fragment["verification"].clone();
+        artifacts.push(artifact("mill_program", "mill.nc", toolpaths.mill_nc.clone().into_bytes()));
+        artifacts.push(artifact(
+            "deposit_program",
+            "deposit.nc",
+            toolpaths.deposit_nc.clone().into_bytes(),
+        ));
+        artifacts.push(json_artifact("verify", "verify.json", &serde_json::to_value(&toolpaths.verify)?)?);
+        let deviation: Vec<i32> = toolpaths
+            .verify_deviation_mm
+            .iter()
+            .map(|d| (d * 1000.0).round().clamp(i32::MIN as f64, i32::MAX as f64) as i32)
+            .collect();
+        artifacts.push(artifact(
+            "verify_cloud",
+            "verify_mill.ply",
+            ply_bytes(
+                &toolpaths.verify_cloud,
+                "mendcell verify_mill: simulated machined surface, F0 at home, mm; deviation_um > 0 is material left",
+                vec![("deviation_um".into(), deviation)],
+            )?,
+        ));
         report["timings_ms"]["strategy"] = json!(strategy_ms);
         report["timings_ms"]["toolpaths"] = json!(toolpath_ms);
         Ok((artifacts, report))
