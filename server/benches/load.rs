@@ -52,14 +52,22 @@ async fn run(seconds: f64, rps: f64, ws_clients: usize) -> anyhow::Result<()> {
     settings.scanner.sim_columns = 180;
     settings.scanner.sim_rows = 135;
     let events = tokio::sync::broadcast::channel(mendcell::app::EVENT_CAPACITY).0;
-    let runtime = Arc::new(CellRuntime::start(&settings, events.clone(), &dir.path().join("run")).await?);
+    let runtime =
+        Arc::new(CellRuntime::start(&settings, events.clone(), &dir.path().join("run")).await?);
     runtime.cell().reset("bench").await?;
-    let executor = Arc::new(CellExecutor::new(Arc::new(settings.clone()), runtime.clone()));
-    let app = Application::build_with_cell(settings, executor, events, Some(runtime.clone())).await?;
+    let executor = Arc::new(CellExecutor::new(
+        Arc::new(settings.clone()),
+        runtime.clone(),
+    ));
+    let app =
+        Application::build_with_cell(settings, executor, events, Some(runtime.clone())).await?;
     let port = app.port();
     let runner = app.runner();
     let (secret, hash) = new_secret()?;
-    runner.store().add_token("bench", Role::Operator.as_str(), &hash).await?;
+    runner
+        .store()
+        .add_token("bench", Role::Operator.as_str(), &hash)
+        .await?;
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(app.run_until_stopped(async {
         let _ = stopped.await;
@@ -76,7 +84,10 @@ async fn run(seconds: f64, rps: f64, ws_clients: usize) -> anyhow::Result<()> {
         "die",
     )?;
     let form = reqwest::multipart::Form::new()
-        .part("nominal", reqwest::multipart::Part::bytes(stl).file_name("die.stl"))
+        .part(
+            "nominal",
+            reqwest::multipart::Part::bytes(stl).file_name("die.stl"),
+        )
         .text("parameters", "{}");
     let job: serde_json::Value = client
         .post(format!("{base}/api/v1/jobs"))
@@ -95,11 +106,13 @@ async fn run(seconds: f64, rps: f64, ws_clients: usize) -> anyhow::Result<()> {
         .error_for_status()?;
 
     // WebSocket subscribers: count what each receives.
-    let received: Arc<Vec<AtomicU64>> = Arc::new((0..ws_clients).map(|_| AtomicU64::new(0)).collect());
+    let received: Arc<Vec<AtomicU64>> =
+        Arc::new((0..ws_clients).map(|_| AtomicU64::new(0)).collect());
     let mut ws_tasks = Vec::new();
     for i in 0..ws_clients {
         let url = format!("ws://127.0.0.1:{port}/api/v1/events?topics=cell,jobs,position");
-        let mut request = tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(url)?;
+        let mut request =
+            tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(url)?;
         request
             .headers_mut()
             .insert("Authorization", format!("Bearer {secret}").parse()?);
@@ -129,8 +142,12 @@ async fn run(seconds: f64, rps: f64, ws_clients: usize) -> anyhow::Result<()> {
         tick.tick().await;
         let url = format!("{base}{}", paths[(sent % paths.len() as u64) as usize]);
         sent += 1;
-        let (client, secret, errors, latencies) =
-            (client.clone(), secret.clone(), errors.clone(), latencies.clone());
+        let (client, secret, errors, latencies) = (
+            client.clone(),
+            secret.clone(),
+            errors.clone(),
+            latencies.clone(),
+        );
         handles.push(tokio::spawn(async move {
             let t = Instant::now();
             match client.get(&url).bearer_auth(&secret).send().await {
@@ -162,7 +179,11 @@ async fn run(seconds: f64, rps: f64, ws_clients: usize) -> anyhow::Result<()> {
     let counts: Vec<u64> = received.iter().map(|c| c.load(Ordering::Relaxed)).collect();
     let min_ws = counts.iter().copied().min().unwrap_or(0);
     let max_ws = counts.iter().copied().max().unwrap_or(0);
-    println!("load: {sent} requests in {elapsed:.1} s ({:.0}/s), {} errors", sent as f64 / elapsed, errors.load(Ordering::Relaxed));
+    println!(
+        "load: {sent} requests in {elapsed:.1} s ({:.0}/s), {} errors",
+        sent as f64 / elapsed,
+        errors.load(Ordering::Relaxed)
+    );
     println!(
         "REST latency ms: p50 {:.2}, p95 {:.2}, p99 {:.2}, max {:.2}",
         percentile(&l, 0.5),

@@ -18,8 +18,8 @@ pub mod plant_settings;
 pub mod scan_plan;
 pub mod scan_settings;
 pub mod store;
-pub mod webhooks;
 pub mod strategy_settings;
 pub mod toolpath_settings;
+pub mod webhooks;
 
 pub use config::Settings;

@@ -15,5 +15,9 @@ pub fn toolpath_config(settings: &Settings, job: &str) -> mend_geometry::toolpat
     cfg.post = settings.post.clone();
     cfg.table = settings.table.kinematics();
     cfg.job = job.to_owned();
+    // One source for the gas times: the programs dwell what the cell's
+    // interlock enforces ([torch]), so the cell never refuses its own arc.
+    cfg.deposit.preflow_s = settings.torch.pre_flow_s;
+    cfg.deposit.postflow_s = settings.torch.post_flow_s;
     cfg
 }

@@ -1,11 +1,16 @@
 //! Deviation of a re-scan from the surface it should match (thesis §5.2,
 //! Fig. 5.14–5.16): after milling the scan is compared with the prepared part
 //! Ip, after deposition with the nominal. Signed distances are exact (mesh
-//! projection), negative below the surface (material missing).
+//! projection), negative below the surface (material missing). The
+//! statistics are of the deviation averaged over a small neighbourhood (as
+//! the damage extraction smooths depth, thesis §3.5): a structured-light
+//! scan has ~0.3 mm of depth noise per point, and the question is whether
+//! the surface is where it should be, not how noisy one point is.
 
 use rayon::prelude::*;
 
 use super::NominalSurface;
+use crate::cloud::PointIndex;
 use crate::math::{Isometry3, Point3};
 
 /// Statistics of |deviation| over a re-scan, mm.
@@ -13,6 +18,9 @@ use crate::math::{Isometry3, Point3};
 pub struct Deviation {
     /// Signed distance of each point (mm, negative = below the surface).
     pub signed_mm: Vec<f64>,
+    /// The same averaged over the point's neighbours within the smoothing
+    /// radius (mm); the statistics below are of these.
+    pub smoothed_mm: Vec<f64>,
     pub mean_abs_mm: f64,
     pub mean_signed_mm: f64,
     pub p95_abs_mm: f64,
@@ -24,13 +32,15 @@ pub struct Deviation {
 pub const DEFAULT_IGNORE_BEYOND_MM: f64 = 5.0;
 
 /// Deviation of `points_in_machine` from `surface`, placed in F0 by
-/// `machine_from_surface`. Points farther than `ignore_beyond_mm` are
-/// reported in `signed_mm` but left out of the statistics. `None` when no
-/// point is within that distance.
+/// `machine_from_surface`, averaged over `smoothing_radius_mm` (0: per
+/// point). Points farther than `ignore_beyond_mm` are reported in
+/// `signed_mm` but left out of the averages and the statistics. `None` when
+/// no point is within that distance.
 pub fn deviation(
     points_in_machine: &[Point3],
     surface: &NominalSurface,
     machine_from_surface: &Isometry3,
+    smoothing_radius_mm: f64,
     ignore_beyond_mm: f64,
 ) -> Option<Deviation> {
     let surface_from_machine = machine_from_surface.inverse();
@@ -38,10 +48,37 @@ pub fn deviation(
         .par_iter()
         .map(|p| surface.signed_distance(&(surface_from_machine * p)).0)
         .collect();
-    let mut near: Vec<f64> = signed_mm
+    let usable = |d: f64| d.is_finite() && d.abs() <= ignore_beyond_mm;
+    let smoothed_mm: Vec<f64> = if smoothing_radius_mm > 0.0 {
+        let index = PointIndex::new(points_in_machine);
+        points_in_machine
+            .par_iter()
+            .zip(signed_mm.par_iter())
+            .map(|(p, &own)| {
+                if !usable(own) {
+                    return own;
+                }
+                let (sum, n) = index
+                    .within(p, smoothing_radius_mm)
+                    .into_iter()
+                    .map(|j| signed_mm[j])
+                    .filter(|&d| usable(d))
+                    .fold((0.0, 0usize), |(s, n), d| (s + d, n + 1));
+                if n > 0 {
+                    sum / n as f64
+                } else {
+                    own
+                }
+            })
+            .collect()
+    } else {
+        signed_mm.clone()
+    };
+    let mut near: Vec<f64> = smoothed_mm
         .iter()
-        .copied()
-        .filter(|d| d.is_finite() && d.abs() <= ignore_beyond_mm)
+        .zip(&signed_mm)
+        .filter(|(_, &own)| usable(own))
+        .map(|(&s, _)| s)
         .collect();
     if near.is_empty() {
         return None;
@@ -55,6 +92,7 @@ pub fn deviation(
     let max_abs_mm = abs[abs.len() - 1];
     Some(Deviation {
         signed_mm,
+        smoothed_mm,
         mean_abs_mm,
         mean_signed_mm,
         p95_abs_mm,
@@ -95,7 +133,7 @@ mod tests {
             .collect();
         points.push(Point3::new(105.0, 5.0, 10.3));
         points.push(Point3::new(105.0, 5.0, 30.0));
-        let d = deviation(&points, &surface, &shift, 5.0).expect("points near");
+        let d = deviation(&points, &surface, &shift, 0.0, 5.0).expect("points near");
         assert_eq!(d.signed_mm.len(), 22);
         assert!((d.signed_mm[0] + 0.1).abs() < 1e-9, "{}", d.signed_mm[0]);
         assert!((d.signed_mm[20] - 0.3).abs() < 1e-9);

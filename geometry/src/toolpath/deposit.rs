@@ -90,12 +90,19 @@ pub(crate) fn plan(
             let (x, y) = path[0];
             ops.push(Op::Rapid(Point3::new(x, y, z_clear)));
             ops.push(Op::Rapid(Point3::new(x, y, z_torch)));
-            // Arc-on sequence (thesis §4.4, PROTOCOLS.md): gas set-point and
-            // pre-flow, pilot, current set-point, powder, arc.
+            // Arc-on sequence (thesis §4.4, PROTOCOLS.md): gas set-point, gas
+            // on and its pre-flow, pilot, current set-point, arc. The cell
+            // refuses M100 unless the gas has flowed `pre_flow_s` with the
+            // pilot lit, so the dwell sits between gas on and the arc.
             ops.push(Op::Cell {
                 code: post.gas_flow,
                 p: Some(gas),
                 what: "powder-gas flow set-point",
+            });
+            ops.push(Op::Cell {
+                code: post.powder_on,
+                p: None,
+                what: "powder gas on",
             });
             ops.push(Op::Dwell(dc.preflow_s));
             ops.push(Op::Cell {
@@ -109,11 +116,6 @@ pub(crate) fn plan(
                 what: "arc current set-point",
             });
             ops.push(Op::Cell {
-                code: post.powder_on,
-                p: None,
-                what: "powder gas on",
-            });
-            ops.push(Op::Cell {
                 code: post.arc_on,
                 p: None,
                 what: "arc on",
@@ -121,18 +123,18 @@ pub(crate) fn plan(
             for &(x, y) in &path[1..] {
                 ops.push(Op::Feed(Point3::new(x, y, z_torch), dc.feed_mm_per_min));
             }
-            // Arc-off sequence: arc, powder, post-flow under the pilot's gas, pilot.
+            // Arc-off sequence: arc off, gas post-flow, gas off, pilot off.
             ops.push(Op::Cell {
                 code: post.arc_off,
                 p: None,
                 what: "arc off",
             });
+            ops.push(Op::Dwell(dc.postflow_s));
             ops.push(Op::Cell {
                 code: post.powder_off,
                 p: None,
                 what: "powder gas off",
             });
-            ops.push(Op::Dwell(dc.postflow_s));
             ops.push(Op::Cell {
                 code: post.pilot_off,
                 p: None,

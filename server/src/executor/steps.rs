@@ -401,7 +401,11 @@ pub async fn extract(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
     Ok(StepOutput {
         artifacts: vec![
             artifact("damage", "damage.ply", damage_ply),
-            json_artifact("damage_regions", "damage_regions.json", &json!({"regions": regions}))?,
+            json_artifact(
+                "damage_regions",
+                "damage_regions.json",
+                &json!({"regions": regions}),
+            )?,
             json_artifact("report", "report.json", &report)?,
         ],
     })
@@ -444,9 +448,16 @@ struct StoredRegions {
     regions: Vec<StoredRegion>,
 }
 
-fn nominal_in_machine(nominal: &TriMesh, machine_from_nominal: &mend_geometry::math::Isometry3) -> TriMesh {
+fn nominal_in_machine(
+    nominal: &TriMesh,
+    machine_from_nominal: &mend_geometry::math::Isometry3,
+) -> TriMesh {
     TriMesh {
-        vertices: nominal.vertices.iter().map(|p| machine_from_nominal * p).collect(),
+        vertices: nominal
+            .vertices
+            .iter()
+            .map(|p| machine_from_nominal * p)
+            .collect(),
         triangles: nominal.triangles.clone(),
     }
 }
@@ -579,6 +590,7 @@ async fn rescan_and_compare(
     )
     .await?;
     let clean_config = settings.repair_config().clean;
+    let smoothing_mm = settings.repair_config().damage.smoothing_radius_mm;
     let outcome = spawn_blocking_in_span(move || -> anyhow::Result<_> {
         let (clean, _, _) = pipeline::clean(&merged, &clean_config)?;
         let surface = NominalSurface::new(&reference_in_machine)?;
@@ -587,17 +599,18 @@ async fn rescan_and_compare(
             &clean.points,
             &surface,
             &identity,
+            smoothing_mm,
             damage::deviation::DEFAULT_IGNORE_BEYOND_MM,
         )
         .ok_or_else(|| anyhow!("the re-scan has no point within 5 mm of the expected part; check the part and the scanner"))?;
         let microns: Vec<i32> = d
-            .signed_mm
+            .smoothed_mm
             .iter()
             .map(|v| (v * 1000.0).round().clamp(-1e9, 1e9) as i32)
             .collect();
         let ply = ply_bytes(
             &clean,
-            "mendcell re-scan deviation: F0, mm; deviation_um = signed distance to the expected surface in micrometres (negative = material missing)",
+            "mendcell re-scan deviation: F0, mm; deviation_um = signed distance to the expected surface, averaged over [damage] smoothing_radius_mm, in micrometres (negative = material missing)",
             vec![("deviation_um".into(), microns)],
         )?;
         Ok((d, ply))

@@ -487,13 +487,15 @@ impl Cell {
         // Interpreted from where the machine is, so the first move starts
         // there (the motion drivers refuse a program that starts elsewhere).
         let mut gcode = self.inner.config.gcode.clone();
-        let here = self.inner.motion.status().borrow().position;
+        let here = self.inner.motion.position().await?;
         gcode.start = mend_geometry::gcode::Position::new(here.x, here.y, here.z, here.a, here.b);
-        let program = mend_geometry::gcode::parse_program(program_text, &gcode)
-            .map_err(|source| CellError::Program {
-            name: name.to_owned(),
-            source,
-        })?;
+        let program =
+            mend_geometry::gcode::parse_program(program_text, &gcode).map_err(|source| {
+                CellError::Program {
+                    name: name.to_owned(),
+                    source,
+                }
+            })?;
         {
             let mut s = self.inner.lock();
             if s.estop {

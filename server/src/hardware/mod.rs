@@ -17,9 +17,9 @@
 //! - `cell`: owns one of each, enforces the interlocks, publishes [`CellSnapshot`].
 
 pub mod cell;
+pub mod motion;
 pub mod scanner;
 pub mod torch;
-pub mod motion;
 pub mod transport;
 
 use futures_util::future::BoxFuture;
@@ -209,6 +209,12 @@ pub trait Motion: Send + Sync {
     /// Stops motion now and flushes the buffer; a running program fails.
     fn abort(&self) -> BoxFuture<'_, Result<(), HardwareError>>;
     fn home(&self) -> BoxFuture<'_, Result<(), HardwareError>>;
+    /// The machine position now: a fresh reading where the controller
+    /// allows one (programs are interpreted from it), else the latest status.
+    fn position(&self) -> BoxFuture<'_, Result<AxesPosition, HardwareError>> {
+        let p = self.status().borrow().position;
+        Box::pin(async move { Ok(p) })
+    }
     /// Jogs one axis (`'X'`…`'B'`) by `distance` (mm or deg) at `feed` mm/min.
     fn jog(&self, axis: char, distance: f64, feed: f64)
         -> BoxFuture<'_, Result<(), HardwareError>>;

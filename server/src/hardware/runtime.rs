@@ -84,7 +84,11 @@ impl SimSettings {
         {
             return Err("sim.axis_scale entries must be within 0.9..1.1".into());
         }
-        if self.tool_offset_mm.iter().any(|v| !(v.is_finite() && v.abs() <= 10.0)) {
+        if self
+            .tool_offset_mm
+            .iter()
+            .any(|v| !(v.is_finite() && v.abs() <= 10.0))
+        {
             return Err("sim.tool_offset_mm entries must be within -10..10 mm".into());
         }
         Ok(())
@@ -135,7 +139,10 @@ impl CellRuntime {
         use super::torch::TorchKind;
         settings.sim.check().map_err(|e| device_error("cell", e))?;
         let config = CellConfig::from_settings(settings).map_err(|(key, value, expected)| {
-            device_error("cell", format!("config {key} = {value}: expected {expected}"))
+            device_error(
+                "cell",
+                format!("config {key} = {value}: expected {expected}"),
+            )
         })?;
         std::fs::create_dir_all(run_dir).map_err(|e| {
             device_error(
@@ -345,6 +352,8 @@ impl CellOps for CellRuntime {
 /// For tests: the simulated part's true pose (F0 from its CAD frame).
 impl CellRuntime {
     pub fn sim_machine_from_nominal(&self) -> Option<Isometry3> {
-        self.sim.as_ref().map(|s| s.part.scene().machine_from_nominal)
+        self.sim
+            .as_ref()
+            .map(|s| s.part.scene().machine_from_nominal)
     }
 }

@@ -386,7 +386,9 @@ pub async fn cell_reset(
 ) -> Result<Json<CellStatus>, ApiError> {
     caller.require(Role::Operator)?;
     let Some(cell) = state.cell.clone() else {
-        return Err(ApiError::conflict("this daemon runs without a cell; nothing to reset"));
+        return Err(ApiError::conflict(
+            "this daemon runs without a cell; nothing to reset",
+        ));
     };
     cell.cell()
         .reset(&caller.who)

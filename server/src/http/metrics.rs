@@ -225,7 +225,7 @@ impl Metrics {
             CellEvent::CellStatus { snapshot } => m.snapshot = Some(snapshot.clone()),
             CellEvent::Fault { device, .. } => *m.faults.entry(device.clone()).or_default() += 1,
             CellEvent::EStop { .. } => m.estops += 1,
-            CellEvent::JobCreated { .. } => {}
+            CellEvent::JobCreated { .. } | CellEvent::Position { .. } => {}
         });
     }
 

@@ -750,6 +750,10 @@ impl Motion for Kflop {
         Box::pin(self.inner.home())
     }
 
+    fn position(&self) -> BoxFuture<'_, Result<AxesPosition, HardwareError>> {
+        Box::pin(self.inner.current_position())
+    }
+
     fn jog(
         &self,
         axis: char,

@@ -1,0 +1,190 @@
+//! A repair job runs created → printed on the simulated cell through the
+//! daemon, exactly as `mendcell serve` runs it: the motion simulator on a
+//! pty streamed by the KFLOP driver, the PTA bridge simulator behind the
+//! bridge driver, the simulated scanner shim over HTTP, the Cell's
+//! interlocks, and every geometry step on real generated scans.
+
+use std::time::{Duration, Instant};
+
+use mend_geometry::io::{self, StlFormat};
+use mendcell::auth::{new_secret, Role};
+use mendcell::Settings;
+use serde_json::Value;
+
+/// Settings for a fast simulated cell: time-scaled motion, short gas times,
+/// smaller scanner frames.
+pub fn fast_cell_settings(data_dir: &std::path::Path) -> Settings {
+    let mut s = Settings::default();
+    s.server.bind = "127.0.0.1:0".into();
+    s.server.data_dir = data_dir.to_owned();
+    s.server.max_upload_mb = 16;
+    s.motion.time_scale = 400.0;
+    s.torch.pre_flow_s = 0.05;
+    s.torch.post_flow_s = 0.05;
+    s.toolpath.deposit.interlayer_dwell_s = 0.5;
+    s.scanner.sim_columns = 480;
+    s.scanner.sim_rows = 360;
+    s
+}
+
+struct Client {
+    base: String,
+    token: String,
+    http: reqwest::Client,
+}
+
+impl Client {
+    async fn get(&self, path: &str) -> Value {
+        self.http
+            .get(format!("{}{path}", self.base))
+            .bearer_auth(&self.token)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap()
+    }
+    async fn post(&self, path: &str) -> (u16, Value) {
+        let r = self
+            .http
+            .post(format!("{}{path}", self.base))
+            .bearer_auth(&self.token)
+            .send()
+            .await
+            .unwrap();
+        (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
+    }
+    async fn wait_state(&self, id: i64, want: &str, limit: Duration) -> Value {
+        let deadline = Instant::now() + limit;
+        loop {
+            let job = self.get(&format!("/api/v1/jobs/{id}")).await;
+            let state = job["job"]["state"].as_str().unwrap_or("").to_owned();
+            if state == want {
+                return job;
+            }
+            assert!(
+                !state.starts_with("failed") && !state.starts_with("aborted"),
+                "job {id} is {state} while waiting for {want}: {:#}",
+                job["transitions"]
+            );
+            assert!(
+                Instant::now() < deadline,
+                "job {id} still {state}, not {want}"
+            );
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    }
+    async fn artifact_json(&self, job: &Value, kind: &str) -> Value {
+        let id = job["artifacts"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|a| a["kind"] == kind)
+            .map(|a| a["id"].as_i64().unwrap())
+            .max()
+            .unwrap_or_else(|| panic!("no {kind} artifact"));
+        self.get(&format!("/api/v1/jobs/{}/artifacts/{id}", job["job"]["id"]))
+            .await
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_repair_job_runs_from_created_to_printed_on_the_simulated_cell() {
+    let dir = tempfile::tempdir().unwrap();
+    let settings = fast_cell_settings(dir.path());
+    let app = mendcell::cli::serve::start_daemon(settings).await.unwrap();
+    let port = app.port();
+    let (token, hash) = new_secret().unwrap();
+    app.runner()
+        .store()
+        .add_token("test", Role::Operator.as_str(), &hash)
+        .await
+        .unwrap();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(app.run_until_stopped(async {
+        let _ = stopped.await;
+    }));
+    let c = Client {
+        base: format!("http://127.0.0.1:{port}"),
+        token,
+        http: reqwest::Client::new(),
+    };
+
+    // After a start the cell is latched: nothing moves until an operator
+    // resets it.
+    let status = c.get("/api/v1/cell/status").await;
+    assert_eq!(status["hardware"], "sim");
+    assert_eq!(status["snapshot"]["estop"], true, "{status:#}");
+    let (code, body) = c.post("/api/v1/cell/reset").await;
+    assert_eq!(code, 200, "{body}");
+    assert_eq!(body["snapshot"]["estop"], false);
+
+    let mut stl = Vec::new();
+    io::write_stl(
+        &mut stl,
+        &mend_geometry::synth::PartKind::Die.nominal(),
+        StlFormat::Binary,
+        "die",
+    )
+    .unwrap();
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "nominal",
+            reqwest::multipart::Part::bytes(stl).file_name("die.stl"),
+        )
+        .text("parameters", "{}");
+    let created: Value = c
+        .http
+        .post(format!("{}/api/v1/jobs", c.base))
+        .bearer_auth(&c.token)
+        .multipart(form)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let id = created["job"]["id"].as_i64().unwrap();
+    let (code, body) = c.post(&format!("/api/v1/jobs/{id}/start")).await;
+    assert_eq!(code, 200, "{body}");
+
+    let job = c
+        .wait_state(id, "awaiting_approval:machine", Duration::from_secs(600))
+        .await;
+    let report = c.artifact_json(&job, "report").await;
+    assert_eq!(
+        report["damage"]["regions"].as_array().unwrap().len(),
+        1,
+        "one cavity"
+    );
+    let v = &report["volumes"];
+    assert!(v["deposit_mm3"].as_f64().unwrap() > 10.0, "{v:#}");
+    let verify = c.artifact_json(&job, "verify").await;
+    assert_eq!(verify["mill"]["collisions"], 0, "{verify:#}");
+    assert!(
+        verify["deposit"]["coverage"].as_f64().unwrap() >= 0.99,
+        "{verify:#}"
+    );
+
+    let (code, body) = c.post(&format!("/api/v1/jobs/{id}/approve")).await;
+    assert_eq!(code, 200, "{body}");
+    let job = c
+        .wait_state(id, "awaiting_approval:print", Duration::from_secs(600))
+        .await;
+    let machined = c.artifact_json(&job, "deviation_machined").await;
+    assert_eq!(machined["pass"], true, "{machined:#}");
+
+    let (code, body) = c.post(&format!("/api/v1/jobs/{id}/approve")).await;
+    assert_eq!(code, 200, "{body}");
+    let job = c.wait_state(id, "printed", Duration::from_secs(600)).await;
+    let printed = c.artifact_json(&job, "deviation_printed").await;
+    assert_eq!(printed["pass"], true, "{printed:#}");
+
+    // The cell ends idle with the arc off.
+    let status = c.get("/api/v1/cell/status").await;
+    assert_eq!(status["snapshot"]["torch"]["arc"], false);
+    assert_eq!(status["snapshot"]["motion"]["state"], "idle", "{status:#}");
+    let _ = stop.send(());
+    server.await.unwrap().unwrap();
+}
