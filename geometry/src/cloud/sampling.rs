@@ -4,13 +4,11 @@
 //! `sample_points_poisson_disk` does: draw many uniform samples, then remove
 //! the most crowded one until the target count remains.
 
-use std::collections::BinaryHeap;
-
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use super::{PointCloud, PointIndex};
+use super::PointCloud;
 use crate::math::Point3;
 use crate::mesh::TriMesh;
 
@@ -56,63 +54,283 @@ pub fn sample_uniform(mesh: &TriMesh, n: usize, seed: u64) -> PointCloud {
     cloud
 }
 
+/// Candidates drawn per output sample (Yuksel 2015 §5 uses 5×, as Open3D).
+const CANDIDATE_FACTOR: usize = 5;
+/// Weight exponent α (eq. 2).
+const ALPHA: i32 = 8;
+/// Weight limiting: r_min = r_max · (1 − (n/m)^γ) · β (eq. 3, paper defaults).
+const BETA: f64 = 0.65;
+const GAMMA: f64 = 1.5;
+/// Weights are summed in 32.32 fixed point: every sum is exact, so a
+/// sample's weight after removals is the same whatever order its neighbours
+/// were found or removed in, and the elimination is reproducible bit for bit.
+const WEIGHT_ONE: f64 = (1u64 << 32) as f64;
+/// The neighbour grid never has more cells than this (4 bytes each); a
+/// larger part gets coarser cells, which only costs more distance tests.
+const MAX_GRID_CELLS: usize = 1 << 23;
+
 /// `n` Poisson-disk distributed samples on the surface (Yuksel 2015 with
 /// the paper's defaults: 5× candidates, α = 8, β = 0.65, γ = 1.5).
 pub fn sample_poisson_disk(mesh: &TriMesh, n: usize, seed: u64) -> PointCloud {
-    let candidates = sample_uniform(mesh, n.saturating_mul(5), seed);
-    let m = candidates.len();
-    if m <= n {
+    let candidates = sample_uniform(mesh, n.saturating_mul(CANDIDATE_FACTOR), seed);
+    if candidates.len() <= n {
         return candidates;
     }
-    let area = mesh.area();
+    let alive = eliminate(&candidates.points, n, mesh.area(), MAX_GRID_CELLS);
+    candidates.filter_by(&alive)
+}
+
+/// Yuksel's weighted sample elimination of `points` (uniform samples of a
+/// surface of `area_mm2`) down to `n`: which points survive.
+///
+/// Every candidate i carries the weight w_i = Σ_j (1 − d̂_ij / 2r_max)^α over
+/// the candidates j within 2r_max (eq. 2, d̂ = max(d, r_min)); the heaviest
+/// (most crowded) is removed and its neighbours' weights drop by what it
+/// contributed, until n remain (§4, Algorithm 1). The fixed-radius queries
+/// go through a uniform grid of cells ≥ 2r_max: all neighbours of a point lie
+/// in its own cell and the 26 around it, and the grid costs two passes over
+/// the points to build, where a k-d tree query per removal dominated.
+fn eliminate(points: &[Point3], n: usize, area_mm2: f64, max_cells: usize) -> Vec<bool> {
+    let m = points.len();
+    let mut alive = vec![true; m];
+    if m <= n {
+        return alive;
+    }
     // Eq. (5) for a 2-D domain: the largest radius n disks can have.
-    let r_max = (area / (2.0 * 3f64.sqrt() * n as f64)).sqrt();
-    let r_min = r_max * (1.0 - (n as f64 / m as f64).powf(1.5)) * 0.65;
-    let index = PointIndex::new(&candidates.points);
-    let neighbours: Vec<Vec<(usize, f64)>> = candidates
-        .points
+    let r_max = (area_mm2 / (2.0 * 3f64.sqrt() * n.max(1) as f64)).sqrt();
+    if !(r_max.is_finite() && r_max > 0.0) {
+        // No area to spread over: keep the first n (nothing to tell them apart).
+        alive.iter_mut().skip(n).for_each(|a| *a = false);
+        return alive;
+    }
+    let r_min = r_max * (1.0 - (n as f64 / m as f64).powf(GAMMA)) * BETA;
+    let reach = 2.0 * r_max;
+    let weight = |d: f64| -> u64 {
+        let d = d.max(r_min);
+        ((1.0 - d / reach).powi(ALPHA) * WEIGHT_ONE) as u64
+    };
+    let grid = CellGrid::new(points, reach, max_cells);
+
+    // Initial weights, in the grid's order for locality, then scattered.
+    let sorted_weights: Vec<u64> = grid
+        .sorted
         .par_iter()
-        .enumerate()
-        .map(|(i, p)| {
-            index
-                .within(p, 2.0 * r_max)
-                .into_iter()
-                .filter(|&j| j != i)
-                .map(|j| {
-                    // Eq. (2): w = (1 - d̂ / 2r_max)^α with d̂ = max(d, r_min).
-                    let d = (candidates.points[j] - p).norm().max(r_min);
-                    (j, (1.0 - d / (2.0 * r_max)).powi(8))
-                })
-                .collect()
+        .zip(grid.order.par_iter())
+        .map(|(p, &i)| {
+            let mut sum = 0u64;
+            grid.for_each_within(p, reach, |j, d| {
+                if j != i {
+                    sum += weight(d);
+                }
+            });
+            sum
         })
         .collect();
-    let mut weight: Vec<f64> = neighbours
-        .iter()
-        .map(|nb| nb.iter().map(|&(_, w)| w).sum())
-        .collect();
-    let mut alive = vec![true; m];
-    // Max-heap with lazy updates: an entry is current when its weight matches.
-    let mut heap: BinaryHeap<(u64, usize)> = weight
-        .iter()
-        .enumerate()
-        .map(|(i, &w)| (w.to_bits(), i))
-        .collect();
+    let mut key = vec![0u64; m];
+    for (&i, &w) in grid.order.iter().zip(&sorted_weights) {
+        key[i as usize] = w;
+    }
+    drop(sorted_weights);
+
+    let mut heap = IndexedMaxHeap::new(key);
     let mut remaining = m;
     while remaining > n {
-        let Some((bits, i)) = heap.pop() else { break };
-        if !alive[i] || bits != weight[i].to_bits() {
-            continue;
-        }
-        alive[i] = false;
+        let Some(i) = heap.pop() else { break };
+        alive[i as usize] = false;
         remaining -= 1;
-        for &(j, w) in &neighbours[i] {
-            if alive[j] {
-                weight[j] = (weight[j] - w).max(0.0);
-                heap.push((weight[j].to_bits(), j));
+        let p = points[i as usize];
+        grid.for_each_within(&[p.x, p.y, p.z], reach, |j, d| {
+            if alive[j as usize] {
+                heap.decrease(j, weight(d));
+            }
+        });
+    }
+    alive
+}
+
+/// Points bucketed by a uniform grid of cubic cells (counting sort by cell).
+struct CellGrid {
+    origin: [f64; 3],
+    cell_mm: f64,
+    dims: [usize; 3],
+    /// Cell c holds `order[starts[c]..starts[c + 1]]`.
+    starts: Vec<u32>,
+    /// Point indices, sorted by cell.
+    order: Vec<u32>,
+    /// Their coordinates, in the same order (one cache line per cell visit).
+    sorted: Vec<[f64; 3]>,
+}
+
+impl CellGrid {
+    /// A grid with cells of at least `min_cell_mm` and at most `max_cells`
+    /// cells over the bounding box of `points` (all finite, fewer than 2³²).
+    fn new(points: &[Point3], min_cell_mm: f64, max_cells: usize) -> CellGrid {
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for p in points {
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        if points.is_empty() {
+            lo = [0.0; 3];
+            hi = [0.0; 3];
+        }
+        let dims_for = |cell: f64| -> [usize; 3] {
+            std::array::from_fn(|k| ((hi[k] - lo[k]) / cell).floor() as usize + 1)
+        };
+        let mut cell_mm = min_cell_mm;
+        let mut dims = dims_for(cell_mm);
+        // Coarsen until the grid fits (each step at least 1% coarser).
+        loop {
+            let cells = dims.iter().fold(1usize, |a, &d| a.saturating_mul(d));
+            if cells <= max_cells.max(1) {
+                break;
+            }
+            cell_mm *= (cells as f64 / max_cells.max(1) as f64).cbrt().max(1.01);
+            dims = dims_for(cell_mm);
+        }
+        let cells = dims[0] * dims[1] * dims[2];
+        let mut grid = CellGrid {
+            origin: lo,
+            cell_mm,
+            dims,
+            starts: vec![0; cells + 1],
+            order: Vec::new(),
+            sorted: Vec::new(),
+        };
+        let cell_ids: Vec<u32> = points
+            .iter()
+            .map(|p| {
+                let c = grid.cell_of(&[p.x, p.y, p.z]);
+                ((c[2] * dims[1] + c[1]) * dims[0] + c[0]) as u32
+            })
+            .collect();
+        for &c in &cell_ids {
+            grid.starts[c as usize + 1] += 1;
+        }
+        for c in 0..cells {
+            grid.starts[c + 1] += grid.starts[c];
+        }
+        let mut next: Vec<u32> = grid.starts[..cells].to_vec();
+        grid.order = vec![0; points.len()];
+        for (i, &c) in cell_ids.iter().enumerate() {
+            let slot = &mut next[c as usize];
+            grid.order[*slot as usize] = i as u32;
+            *slot += 1;
+        }
+        grid.sorted = grid
+            .order
+            .iter()
+            .map(|&i| {
+                let p = points[i as usize];
+                [p.x, p.y, p.z]
+            })
+            .collect();
+        grid
+    }
+
+    fn cell_of(&self, p: &[f64; 3]) -> [usize; 3] {
+        std::array::from_fn(|k| {
+            let c = ((p[k] - self.origin[k]) / self.cell_mm).floor();
+            (c.max(0.0) as usize).min(self.dims[k] - 1)
+        })
+    }
+
+    /// Calls `f(index, distance)` for every point closer than `radius_mm`
+    /// (at most one cell) to `p`, `p` itself included when it is a point.
+    fn for_each_within(&self, p: &[f64; 3], radius_mm: f64, mut f: impl FnMut(u32, f64)) {
+        debug_assert!(radius_mm <= self.cell_mm);
+        let r2 = radius_mm * radius_mm;
+        let c = self.cell_of(p);
+        let range = |k: usize| c[k].saturating_sub(1)..=(c[k] + 1).min(self.dims[k] - 1);
+        for z in range(2) {
+            for y in range(1) {
+                let row = (z * self.dims[1] + y) * self.dims[0];
+                let xs = range(0);
+                // The cells of one x-run are contiguous in `order`.
+                let start = self.starts[row + xs.start()] as usize;
+                let end = self.starts[row + xs.end() + 1] as usize;
+                for k in start..end {
+                    let q = &self.sorted[k];
+                    let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2);
+                    if d2 < r2 {
+                        f(self.order[k], d2.sqrt());
+                    }
+                }
             }
         }
     }
-    candidates.filter_by(&alive)
+}
+
+/// A binary max-heap over sample indices keyed by fixed-point weight, with
+/// each sample's position tracked so a weight can drop in place (Yuksel's
+/// implementation keeps the same structure). Ties go to the larger index,
+/// so the order of removals depends on nothing but the weights.
+struct IndexedMaxHeap {
+    heap: Vec<u32>,
+    /// Position of each sample in `heap` (stale once popped).
+    pos: Vec<u32>,
+    key: Vec<u64>,
+}
+
+impl IndexedMaxHeap {
+    fn new(key: Vec<u64>) -> IndexedMaxHeap {
+        let m = key.len();
+        let mut h = IndexedMaxHeap {
+            heap: (0..m as u32).collect(),
+            pos: (0..m as u32).collect(),
+            key,
+        };
+        for i in (0..m / 2).rev() {
+            h.sift_down(i);
+        }
+        h
+    }
+
+    fn above(&self, a: u32, b: u32) -> bool {
+        (self.key[a as usize], a) > (self.key[b as usize], b)
+    }
+
+    fn pop(&mut self) -> Option<u32> {
+        let top = *self.heap.first()?;
+        let last = self.heap.pop()?;
+        if !self.heap.is_empty() {
+            self.heap[0] = last;
+            self.pos[last as usize] = 0;
+            self.sift_down(0);
+        }
+        Some(top)
+    }
+
+    /// Lowers the weight of `i` (still in the heap) by `by`.
+    fn decrease(&mut self, i: u32, by: u64) {
+        let k = &mut self.key[i as usize];
+        *k = k.saturating_sub(by);
+        self.sift_down(self.pos[i as usize] as usize);
+    }
+
+    fn sift_down(&mut self, mut at: usize) {
+        let len = self.heap.len();
+        loop {
+            let (l, r) = (2 * at + 1, 2 * at + 2);
+            let mut best = at;
+            if l < len && self.above(self.heap[l], self.heap[best]) {
+                best = l;
+            }
+            if r < len && self.above(self.heap[r], self.heap[best]) {
+                best = r;
+            }
+            if best == at {
+                return;
+            }
+            self.heap.swap(at, best);
+            self.pos[self.heap[at] as usize] = at as u32;
+            self.pos[self.heap[best] as usize] = best as u32;
+            at = best;
+        }
+    }
 }
 
 /// Poisson-disk samples spaced about `spacing_mm` apart (the scan's spacing).
@@ -133,7 +351,76 @@ pub fn sample_with_spacing(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cloud::PointIndex;
     use crate::math::Vector3;
+
+    /// Yuksel's Algorithm 1 written the slow, obvious way: all pairs for the
+    /// weights, a linear scan for the heaviest sample.
+    fn eliminate_brute_force(points: &[Point3], n: usize, area: f64) -> Vec<bool> {
+        let m = points.len();
+        let r_max = (area / (2.0 * 3f64.sqrt() * n as f64)).sqrt();
+        let r_min = r_max * (1.0 - (n as f64 / m as f64).powf(GAMMA)) * BETA;
+        let w = |i: usize, j: usize| -> u64 {
+            let d = (points[i] - points[j]).norm();
+            if i == j || d >= 2.0 * r_max {
+                return 0;
+            }
+            ((1.0 - d.max(r_min) / (2.0 * r_max)).powi(ALPHA) * WEIGHT_ONE) as u64
+        };
+        let mut key: Vec<u64> = (0..m).map(|i| (0..m).map(|j| w(i, j)).sum()).collect();
+        let mut alive = vec![true; m];
+        for _ in n..m {
+            let i = (0..m)
+                .filter(|&i| alive[i])
+                .max_by_key(|&i| (key[i], i))
+                .unwrap();
+            alive[i] = false;
+            for j in 0..m {
+                if alive[j] {
+                    key[j] -= w(i, j);
+                }
+            }
+        }
+        alive
+    }
+
+    #[test]
+    fn grid_elimination_matches_the_algorithm_done_by_brute_force() {
+        // A curved, folded surface so the grid sees points in every
+        // direction: two faces of a box and a slope.
+        let mesh = TriMesh {
+            vertices: vec![
+                Point3::new(0.0, 0.0, 0.0),
+                Point3::new(20.0, 0.0, 0.0),
+                Point3::new(20.0, 12.0, 0.0),
+                Point3::new(0.0, 12.0, 0.0),
+                Point3::new(0.0, 12.0, 9.0),
+                Point3::new(20.0, 12.0, 9.0),
+                Point3::new(10.0, 20.0, 15.0),
+            ],
+            triangles: vec![[0, 1, 2], [0, 2, 3], [3, 2, 5], [3, 5, 4], [4, 5, 6]],
+        };
+        let n = 300;
+        let candidates = sample_uniform(&mesh, n * CANDIDATE_FACTOR, 9);
+        let expected = eliminate_brute_force(&candidates.points, n, mesh.area());
+        assert_eq!(expected.iter().filter(|&&a| a).count(), n);
+        // Fine cells (2r_max) and cells coarsened by a tiny grid cap: the
+        // neighbour search must find exactly the same pairs either way.
+        for max_cells in [MAX_GRID_CELLS, 8] {
+            let got = eliminate(&candidates.points, n, mesh.area(), max_cells);
+            assert_eq!(got, expected, "grid capped at {max_cells} cells");
+        }
+    }
+
+    #[test]
+    fn degenerate_inputs_keep_the_requested_count() {
+        let points = vec![Point3::new(1.0, 2.0, 3.0); 10];
+        // No area: nothing to spread over, but still n points and no panic.
+        assert_eq!(eliminate(&points, 4, 0.0, MAX_GRID_CELLS).iter().filter(|&&a| a).count(), 4);
+        // All coincident on a real area: weights tie, elimination still ends.
+        assert_eq!(eliminate(&points, 4, 10.0, MAX_GRID_CELLS).iter().filter(|&&a| a).count(), 4);
+        assert!(sample_poisson_disk(&square(0.0), 10, 1).is_empty());
+    }
 
     fn square(size: f64) -> TriMesh {
         let v = vec![
