@@ -6,8 +6,6 @@
 //! errors to calibration drift; refinement absorbs a calibration that is off
 //! by a fraction of a degree and millimetre).
 
-use rayon::prelude::*;
-
 use super::icp::{icp_point_to_plane, IcpConfig, Target};
 use crate::cloud::filter::voxel_downsample;
 use crate::cloud::normals::estimate_normals;
@@ -65,88 +63,170 @@ pub struct Merged {
     pub view_ranges: Vec<std::ops::Range<usize>>,
 }
 
-/// Merges views; see the module notes.
+/// Merges views; see the module notes. Copies every view; to merge views
+/// read one at a time without holding them all, use [`MergeBuilder`].
 pub fn merge_views(
     views: &[View],
     table: &TableKinematics,
     machine_from_scanner: &Isometry3,
     config: &MergeConfig,
 ) -> Merged {
-    let mut machine_from_view: Vec<Isometry3> = views
-        .iter()
-        .map(|v| table.home_from_scanner(machine_from_scanner, v.alpha_deg, v.beta_deg))
-        .collect();
-    let kinematic = machine_from_view.clone();
+    let mut builder = MergeBuilder::new(table, machine_from_scanner, config);
+    builder.reserve(views.iter().map(|v| v.cloud_in_scanner.len()).sum());
+    for v in views {
+        builder.push(v.clone());
+    }
+    builder.finish()
+}
 
-    if config.refine && views.len() > 1 {
-        // Thinned copies in the scanner frame, with normals, for ICP.
-        let thin: Vec<PointCloud> = views
-            .par_iter()
-            .map(|v| {
-                let mut c = voxel_downsample(&v.cloud_in_scanner, config.refine_voxel_mm);
-                if c.normals.is_none() {
-                    let index = PointIndex::new(&c.points);
-                    c.normals = Some(estimate_normals(&c.points, &index, 12));
-                }
-                c
-            })
-            .collect();
-        for _ in 0..config.rounds {
-            for i in 1..views.len() {
-                let mut others = PointCloud::default();
-                for (j, c) in thin.iter().enumerate() {
-                    if j != i {
-                        let mut moved = c.clone();
-                        moved.transform(&machine_from_view[j]);
-                        others.extend(&moved);
-                    }
-                }
-                let Some(normals) = others.normals.as_deref() else {
-                    continue;
-                };
-                let index = PointIndex::new(&others.points);
-                let target = Target {
-                    points: &others.points,
-                    normals,
-                    index: &index,
-                };
-                let result =
-                    icp_point_to_plane(&thin[i].points, &target, machine_from_view[i], &config.icp);
-                if result.inlier_fraction > 0.2 && result.rms_mm.is_finite() {
-                    machine_from_view[i] = result.target_from_source;
-                }
-            }
+/// Merges views one by one as they are read, so six full frames never sit
+/// in memory twice (issue 3: six 3.2M-point frames within 2 GB): each view
+/// is moved into F0 in place and appended, and only its thinned copy is kept
+/// for refinement, whose corrections are applied to the merged points at the
+/// end.
+pub struct MergeBuilder<'a> {
+    table: &'a TableKinematics,
+    machine_from_scanner: &'a Isometry3,
+    config: &'a MergeConfig,
+    cloud: PointCloud,
+    kinematic: Vec<Isometry3>,
+    /// Thinned copies in the scanner frame, with normals (refinement only).
+    thin: Vec<PointCloud>,
+    view_ranges: Vec<std::ops::Range<usize>>,
+}
+
+impl<'a> MergeBuilder<'a> {
+    pub fn new(
+        table: &'a TableKinematics,
+        machine_from_scanner: &'a Isometry3,
+        config: &'a MergeConfig,
+    ) -> MergeBuilder<'a> {
+        MergeBuilder {
+            table,
+            machine_from_scanner,
+            config,
+            cloud: PointCloud::default(),
+            kinematic: Vec::new(),
+            thin: Vec::new(),
+            view_ranges: Vec::new(),
         }
     }
 
-    let corrections = machine_from_view
-        .iter()
-        .zip(&kinematic)
-        .map(|(refined, k)| {
-            let delta = refined * k.inverse();
-            let probe = Vector3::new(100.0, 0.0, 0.0);
-            (
-                (delta * nalgebra::Point3::from(probe) - nalgebra::Point3::from(probe)).norm(),
-                delta.rotation.angle().to_degrees(),
-            )
-        })
-        .collect();
+    /// Room for `points` more points (when the total is known up front).
+    pub fn reserve(&mut self, points: usize) {
+        self.cloud.points.reserve(points);
+    }
 
-    let total: usize = views.iter().map(|v| v.cloud_in_scanner.len()).sum();
-    let mut cloud = PointCloud::default();
-    cloud.points.reserve(total);
-    let mut view_ranges = Vec::with_capacity(views.len());
-    for (v, pose) in views.iter().zip(&machine_from_view) {
-        let mut c = v.cloud_in_scanner.clone();
-        c.transform(pose);
-        let start = cloud.points.len();
-        cloud.extend(&c);
-        view_ranges.push(start..cloud.points.len());
+    /// Adds one view, taking its cloud.
+    pub fn push(&mut self, view: View) {
+        let pose = self.table.home_from_scanner(
+            self.machine_from_scanner,
+            view.alpha_deg,
+            view.beta_deg,
+        );
+        let mut cloud = view.cloud_in_scanner;
+        if self.config.refine {
+            let mut c = voxel_downsample(&cloud, self.config.refine_voxel_mm);
+            if c.normals.is_none() {
+                let index = PointIndex::new(&c.points);
+                c.normals = Some(estimate_normals(&c.points, &index, 12));
+            }
+            self.thin.push(c);
+        }
+        cloud.transform(&pose);
+        let start = self.cloud.points.len();
+        if start == 0 {
+            let reserved = self.cloud.points.capacity();
+            self.cloud = cloud;
+            self.cloud
+                .points
+                .reserve(reserved.saturating_sub(self.cloud.points.len()));
+        } else {
+            self.cloud.extend(&cloud);
+        }
+        self.view_ranges.push(start..self.cloud.points.len());
+        self.kinematic.push(pose);
     }
-    Merged {
-        cloud,
-        machine_from_view,
-        corrections,
-        view_ranges,
+
+    /// Refines (when configured) and returns the merged cloud.
+    pub fn finish(self) -> Merged {
+        let MergeBuilder {
+            config,
+            mut cloud,
+            kinematic,
+            thin,
+            view_ranges,
+            ..
+        } = self;
+        let machine_from_view = if config.refine && kinematic.len() > 1 {
+            refine(&thin, kinematic.clone(), config)
+        } else {
+            kinematic.clone()
+        };
+        let mut corrections = Vec::with_capacity(kinematic.len());
+        for ((refined, k), range) in machine_from_view.iter().zip(&kinematic).zip(&view_ranges) {
+            if refined == k {
+                corrections.push((0.0, 0.0));
+                continue;
+            }
+            let delta = refined * k.inverse();
+            {
+                for p in &mut cloud.points[range.clone()] {
+                    *p = delta * *p;
+                }
+                if let Some(normals) = &mut cloud.normals {
+                    for n in &mut normals[range.clone()] {
+                        *n = delta.rotation * *n;
+                    }
+                }
+            }
+            let probe = nalgebra::Point3::from(Vector3::new(100.0, 0.0, 0.0));
+            corrections.push((
+                (delta * probe - probe).norm(),
+                delta.rotation.angle().to_degrees(),
+            ));
+        }
+        Merged {
+            cloud,
+            machine_from_view,
+            corrections,
+            view_ranges,
+        }
     }
+}
+
+/// Multi-view refinement: round by round, each view but the first is
+/// registered by point-to-plane ICP onto the union of the others.
+fn refine(
+    thin: &[PointCloud],
+    mut machine_from_view: Vec<Isometry3>,
+    config: &MergeConfig,
+) -> Vec<Isometry3> {
+    for _ in 0..config.rounds {
+        for i in 1..thin.len() {
+            let mut others = PointCloud::default();
+            for (j, c) in thin.iter().enumerate() {
+                if j != i {
+                    let mut moved = c.clone();
+                    moved.transform(&machine_from_view[j]);
+                    others.extend(&moved);
+                }
+            }
+            let Some(normals) = others.normals.as_deref() else {
+                continue;
+            };
+            let index = PointIndex::new(&others.points);
+            let target = Target {
+                points: &others.points,
+                normals,
+                index: &index,
+            };
+            let result =
+                icp_point_to_plane(&thin[i].points, &target, machine_from_view[i], &config.icp);
+            if result.inlier_fraction > 0.2 && result.rms_mm.is_finite() {
+                machine_from_view[i] = result.target_from_source;
+            }
+        }
+    }
+    machine_from_view
 }
