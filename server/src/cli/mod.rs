@@ -1,5 +1,6 @@
 //! The `mendcell` command line.
 
+pub mod bench;
 pub mod demo;
 pub mod gcode;
 pub mod inspect;
@@ -127,6 +128,12 @@ pub enum Command {
     /// simulated views/view_NN.ply (scanner frame), plan.json and truth.json
     /// (the part's pose, the damage and its missing volume).
     Synth(synth::SynthArgs),
+    /// Benchmarks that need the whole command (`bench merge`: six full
+    /// frames through `mendcell merge`, time and peak memory).
+    Bench {
+        #[command(subcommand)]
+        command: bench::BenchCommand,
+    },
     /// Start the simulated cell (motion controller, PTA bridge, scanner) as
     /// one process the daemon can connect to. (Not in this build yet: issue #7.)
     Sim,
@@ -257,6 +264,10 @@ pub fn main() -> ExitCode {
         ),
         Command::Sim => not_built("sim", 7),
         Command::Synth(args) => report("synth", synth::run(&args, &mut out)),
+        Command::Bench { command } => report(
+            "bench",
+            bench::run(&command, cli.config.as_deref(), &mut out),
+        ),
         Command::Gcode { command } => gcode::run(&command, &mut out),
     }
 }

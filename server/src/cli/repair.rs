@@ -10,7 +10,7 @@ use anyhow::{bail, Context};
 use mend_geometry::io::{self, PlyWriteOptions};
 use mend_geometry::math::Isometry3;
 use mend_geometry::pipeline::{scan_to_damage, ScanToDamage, Stage};
-use mend_geometry::registration::merge::{merge_views, Merged, View};
+use mend_geometry::registration::merge::{MergeBuilder, Merged, View};
 use serde_json::json;
 
 use crate::config::Settings;
@@ -25,24 +25,21 @@ pub fn merge_plan(plan_path: &Path, settings: &Settings, refine: bool) -> anyhow
             plan_path.display()
         )
     })?;
-    let mut views = Vec::with_capacity(plan.views.len());
+    let mut config = settings.merge.config();
+    config.refine |= refine;
+    let table = plan.table();
+    // One view in memory at a time: six full frames fit in 2 GB (issue 3).
+    let mut builder = MergeBuilder::new(&table, &machine_from_scanner, &config);
     for v in &plan.views {
         let path = plan.view_path(plan_path, v);
         let cloud = io::read_point_cloud_file(&path)?;
-        views.push(View {
+        builder.push(View {
             alpha_deg: v.alpha_deg,
             beta_deg: v.beta_deg,
             cloud_in_scanner: cloud,
         });
     }
-    let mut config = settings.merge.config();
-    config.refine |= refine;
-    Ok(merge_views(
-        &views,
-        &plan.table(),
-        &machine_from_scanner,
-        &config,
-    ))
+    Ok(builder.finish())
 }
 
 /// `mendcell merge --plan plan.json --out merged.ply [--refine]`.
