@@ -63,8 +63,9 @@ fn drifted_case() -> Drifted {
     let centre = scene.table.yaw_axis_point + Vector3::new(0.0, 0.0, 20.0);
     let axis = Vector3::new(1.0, -2.0, 0.7);
     let shift = Vector3::new(0.4, 0.2, -0.7).normalize() * 0.5;
-    let machine_drift = Isometry3::from_parts(Translation3::from(shift), UnitQuaternion::identity())
-        * rotation_about_line(&centre, &axis, 0.5);
+    let machine_drift =
+        Isometry3::from_parts(Translation3::from(shift), UnitQuaternion::identity())
+            * rotation_about_line(&centre, &axis, 0.5);
     Drifted {
         machine_from_scanner_drifted: machine_drift * scene.machine_from_scanner,
         scene,
@@ -153,7 +154,10 @@ fn refinement_absorbs_a_half_degree_half_millimetre_calibration_drift() {
         let ideal = common * truth;
         let off = |m: &Isometry3| {
             let d = ideal * m.inverse();
-            ((d * centre - centre).norm(), d.rotation.angle().to_degrees())
+            (
+                (d * centre - centre).norm(),
+                d.rotation.angle().to_degrees(),
+            )
         };
         eprintln!(
             "view {i}: kinematic {:?}, refined {:?} (mm, deg) from consistent",
@@ -194,6 +198,9 @@ fn refinement_leaves_a_correct_calibration_correct() {
     );
     let (rms, p95) = merge_error(&case, &merged);
     eprintln!("true calibration, refined: rms {rms:.3} mm (p95 {p95:.3})");
-    assert!(rms <= SIGMA_MM / 4.0, "refinement spoiled a good merge: rms {rms} mm");
+    assert!(
+        rms <= SIGMA_MM / 4.0,
+        "refinement spoiled a good merge: rms {rms} mm"
+    );
     assert!(p95 <= SIGMA_MM / 2.0, "p95 {p95} mm");
 }

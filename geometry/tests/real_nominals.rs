@@ -50,8 +50,8 @@ fn load(path: &Path, scale_to_mm: f64, up_in_file: Vector3) -> TriMesh {
             triangles: ply.triangles,
         },
     };
-    let rest = UnitQuaternion::rotation_between(&up_in_file, &Vector3::z())
-        .expect("not opposite to +z");
+    let rest =
+        UnitQuaternion::rotation_between(&up_in_file, &Vector3::z()).expect("not opposite to +z");
     let mesh = TriMesh {
         vertices: mesh
             .vertices
@@ -105,14 +105,24 @@ fn roomiest_top_site(mesh: &TriMesh) -> (Point3, f64) {
     best.expect("an upward face")
 }
 
-fn check(name: &str, nominal: TriMesh, kind: DamageKind, yaw_deg: f64, tilt_deg: f64, symmetric: bool) {
+fn check(
+    name: &str,
+    nominal: TriMesh,
+    kind: DamageKind,
+    yaw_deg: f64,
+    tilt_deg: f64,
+    symmetric: bool,
+) {
     let (anchor, clearance) = roomiest_top_site(&nominal);
     let wanted: f64 = match kind {
         DamageKind::Abrasion => 8.0,
         _ => 4.0,
     };
     let size = wanted.min(0.8 * clearance);
-    assert!(size >= 2.0, "{name}: only {clearance:.2} mm of room on an upward face");
+    assert!(
+        size >= 2.0,
+        "{name}: only {clearance:.2} mm of room on an upward face"
+    );
     let damage = place_damage(&nominal, kind, anchor, Vector3::z(), size).expect("damage");
     let part = DamagedPart::new(nominal, vec![damage]).expect("a closed, outward solid");
 
@@ -122,8 +132,13 @@ fn check(name: &str, nominal: TriMesh, kind: DamageKind, yaw_deg: f64, tilt_deg:
     let rotation = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), tilt_deg.to_radians())
         * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_deg.to_radians());
     let vertices = &scene.part.nominal().vertices;
-    let lowest = vertices.iter().map(|v| (rotation * v).z).fold(f64::INFINITY, f64::min);
-    let centre = vertices.iter().fold(Vector3::zeros(), |a, v| a + rotation * v.coords)
+    let lowest = vertices
+        .iter()
+        .map(|v| (rotation * v).z)
+        .fold(f64::INFINITY, f64::min);
+    let centre = vertices
+        .iter()
+        .fold(Vector3::zeros(), |a, v| a + rotation * v.coords)
         / vertices.len() as f64;
     let c = scene.table.yaw_axis_point;
     scene.machine_from_nominal = Isometry3::from_parts(
@@ -207,5 +222,12 @@ fn solidworks_idler_riser_with_a_cavity() {
         25.4,
         Vector3::z(),
     );
-    check("idler-riser/cavity", riser, DamageKind::Cavity, 141.0, 6.0, false);
+    check(
+        "idler-riser/cavity",
+        riser,
+        DamageKind::Cavity,
+        141.0,
+        6.0,
+        false,
+    );
 }

@@ -9,8 +9,8 @@ mod common;
 use common::{classification, pose_error, true_depth, Case};
 use mend_geometry::synth::scan::{part_pose_on_plate, PosedScene};
 use mend_geometry::synth::{
-    default_scan_plan, default_scene, standard_case, DamageCase, DamageKind, PartKind,
-    PointTruth, ScannerModel,
+    default_scan_plan, default_scene, standard_case, DamageCase, DamageKind, PartKind, PointTruth,
+    ScannerModel,
 };
 
 pub fn run_case(
@@ -26,7 +26,6 @@ pub fn run_case(
         part_pose_on_plate(&scene.part, &scene.table, yaw_deg, tilt_deg, [4.0, -3.0]);
     common::run_scene(scene, &ScannerModel::default(), seed)
 }
-
 
 fn check(
     name: &str,

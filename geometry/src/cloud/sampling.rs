@@ -132,7 +132,7 @@ fn eliminate(points: &[Point3], n: usize, area_mm2: f64, max_cells: usize) -> Ve
     }
     drop(sorted_weights);
 
-    let mut heap = IndexedMaxHeap::new(key);
+    let mut heap = LazyMaxHeap::new(key);
     let mut remaining = m;
     while remaining > n {
         let Some(i) = heap.pop() else { break };
@@ -264,72 +264,44 @@ impl CellGrid {
     }
 }
 
-/// A binary max-heap over sample indices keyed by fixed-point weight, with
-/// each sample's position tracked so a weight can drop in place (Yuksel's
-/// implementation keeps the same structure). Ties go to the larger index,
+/// The heaviest remaining sample, found lazily: the heap holds one entry
+/// per live sample whose stored weight is never below its current weight
+/// (weights only drop). A popped entry that is out of date goes back with its
+/// current weight; one that is current is heavier than every stored, hence
+/// every current, weight: the true maximum. Dropping a weight is then O(1)
+/// instead of a sift through the heap per neighbour (the cache misses of an
+/// indexed heap cost more than the grid saved). Ties go to the larger index,
 /// so the order of removals depends on nothing but the weights.
-struct IndexedMaxHeap {
-    heap: Vec<u32>,
-    /// Position of each sample in `heap` (stale once popped).
-    pos: Vec<u32>,
+struct LazyMaxHeap {
+    heap: std::collections::BinaryHeap<(u64, u32)>,
     key: Vec<u64>,
 }
 
-impl IndexedMaxHeap {
-    fn new(key: Vec<u64>) -> IndexedMaxHeap {
-        let m = key.len();
-        let mut h = IndexedMaxHeap {
-            heap: (0..m as u32).collect(),
-            pos: (0..m as u32).collect(),
-            key,
-        };
-        for i in (0..m / 2).rev() {
-            h.sift_down(i);
-        }
-        h
-    }
-
-    fn above(&self, a: u32, b: u32) -> bool {
-        (self.key[a as usize], a) > (self.key[b as usize], b)
+impl LazyMaxHeap {
+    fn new(key: Vec<u64>) -> LazyMaxHeap {
+        let heap = key
+            .iter()
+            .enumerate()
+            .map(|(i, &k)| (k, i as u32))
+            .collect();
+        LazyMaxHeap { heap, key }
     }
 
     fn pop(&mut self) -> Option<u32> {
-        let top = *self.heap.first()?;
-        let last = self.heap.pop()?;
-        if !self.heap.is_empty() {
-            self.heap[0] = last;
-            self.pos[last as usize] = 0;
-            self.sift_down(0);
+        loop {
+            let (stored, i) = self.heap.pop()?;
+            let current = self.key[i as usize];
+            if stored == current {
+                return Some(i);
+            }
+            self.heap.push((current, i));
         }
-        Some(top)
     }
 
     /// Lowers the weight of `i` (still in the heap) by `by`.
     fn decrease(&mut self, i: u32, by: u64) {
         let k = &mut self.key[i as usize];
         *k = k.saturating_sub(by);
-        self.sift_down(self.pos[i as usize] as usize);
-    }
-
-    fn sift_down(&mut self, mut at: usize) {
-        let len = self.heap.len();
-        loop {
-            let (l, r) = (2 * at + 1, 2 * at + 2);
-            let mut best = at;
-            if l < len && self.above(self.heap[l], self.heap[best]) {
-                best = l;
-            }
-            if r < len && self.above(self.heap[r], self.heap[best]) {
-                best = r;
-            }
-            if best == at {
-                return;
-            }
-            self.heap.swap(at, best);
-            self.pos[self.heap[at] as usize] = at as u32;
-            self.pos[self.heap[best] as usize] = best as u32;
-            at = best;
-        }
     }
 }
 
@@ -416,9 +388,21 @@ mod tests {
     fn degenerate_inputs_keep_the_requested_count() {
         let points = vec![Point3::new(1.0, 2.0, 3.0); 10];
         // No area: nothing to spread over, but still n points and no panic.
-        assert_eq!(eliminate(&points, 4, 0.0, MAX_GRID_CELLS).iter().filter(|&&a| a).count(), 4);
+        assert_eq!(
+            eliminate(&points, 4, 0.0, MAX_GRID_CELLS)
+                .iter()
+                .filter(|&&a| a)
+                .count(),
+            4
+        );
         // All coincident on a real area: weights tie, elimination still ends.
-        assert_eq!(eliminate(&points, 4, 10.0, MAX_GRID_CELLS).iter().filter(|&&a| a).count(), 4);
+        assert_eq!(
+            eliminate(&points, 4, 10.0, MAX_GRID_CELLS)
+                .iter()
+                .filter(|&&a| a)
+                .count(),
+            4
+        );
         assert!(sample_poisson_disk(&square(0.0), 10, 1).is_empty());
     }
 

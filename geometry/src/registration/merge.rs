@@ -119,11 +119,9 @@ impl<'a> MergeBuilder<'a> {
 
     /// Adds one view, taking its cloud.
     pub fn push(&mut self, view: View) {
-        let pose = self.table.home_from_scanner(
-            self.machine_from_scanner,
-            view.alpha_deg,
-            view.beta_deg,
-        );
+        let pose =
+            self.table
+                .home_from_scanner(self.machine_from_scanner, view.alpha_deg, view.beta_deg);
         let mut cloud = view.cloud_in_scanner;
         if self.config.refine {
             let mut c = voxel_downsample(&cloud, self.config.refine_voxel_mm);

@@ -6,7 +6,9 @@ use mend_geometry::math::Isometry3;
 use mend_geometry::pipeline::{scan_to_damage, RepairConfig, ScanToDamage};
 use mend_geometry::registration::merge::{merge_views, MergeConfig, View};
 use mend_geometry::synth::scan::PosedScene;
-use mend_geometry::synth::{default_scan_plan, simulate_views, PointTruth, ScanScene, ScannerModel};
+use mend_geometry::synth::{
+    default_scan_plan, simulate_views, PointTruth, ScanScene, ScannerModel,
+};
 
 pub struct Case {
     pub scene: ScanScene,
@@ -133,4 +135,3 @@ pub fn classification(case: &Case, band_mm: f64) -> (f64, f64, usize, usize) {
     };
     (recall, precision, truly, fp)
 }
-

@@ -82,7 +82,11 @@ pub fn run(
     if let Some(c) = config {
         cmd.arg("--config").arg(c);
     }
-    cmd.arg("merge").arg("--plan").arg(&plan_path).arg("--out").arg(&merged);
+    cmd.arg("merge")
+        .arg("--plan")
+        .arg(&plan_path)
+        .arg("--out")
+        .arg(&merged);
     if *refine {
         cmd.arg("--refine");
     }
@@ -174,7 +178,11 @@ fn children_peak_rss_mb() -> Option<f64> {
     let usage = unsafe { usage.assume_init() };
     // ru_maxrss is in kilobytes on Linux (bytes on macOS).
     let kb = usage.ru_maxrss as f64;
-    Some(if cfg!(target_os = "macos") { kb / 1048576.0 } else { kb / 1024.0 })
+    Some(if cfg!(target_os = "macos") {
+        kb / 1048576.0
+    } else {
+        kb / 1024.0
+    })
 }
 
 #[cfg(not(unix))]
