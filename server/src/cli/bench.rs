@@ -70,11 +70,14 @@ pub fn run(
         rows: *rows,
         ..ScannerModel::default()
     };
-    if ScanPlan::load(&plan_path).is_ok_and(|p| p.views.len() == default_scan_plan().len()) {
-        crate::cli::out_line(out, &format!("reusing the frames in {}", dir.display()));
-    } else {
-        write_frames(&dir, &scanner, out)?;
-    }
+    let frames =
+        if ScanPlan::load(&plan_path).is_ok_and(|p| p.views.len() == default_scan_plan().len()) {
+            crate::cli::out_line(out, &format!("reusing the frames in {}", dir.display()));
+            "frames reused".to_owned()
+        } else {
+            write_frames(&dir, &scanner, out)?;
+            format!("frames of {columns} × {rows}")
+        };
 
     let exe = std::env::current_exe().context("cannot find the mendcell executable")?;
     let merged = dir.join("merged.ply");
@@ -111,7 +114,7 @@ pub fn run(
     crate::cli::out_line(
         out,
         &format!(
-            "bench merge{}: {} views of {columns} × {rows}: {seconds:.2} s wall, peak RSS {peak} \
+            "bench merge{}: {} views ({frames}): {seconds:.2} s wall, peak RSS {peak} \
              (goal ≤ {GOAL_SECONDS} s, ≤ {GOAL_PEAK_MB} MB): {}",
             if *refine { " --refine" } else { "" },
             default_scan_plan().len(),
