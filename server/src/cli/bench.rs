@@ -26,6 +26,9 @@ pub enum BenchCommand {
     /// first second. Exit status 1 when the buffer ran dry, a line was
     /// refused or the rate fell short of --rate.
     Stream(StreamArgs),
+    /// Merge six full frames with `mendcell merge` and report its wall time
+    /// and peak memory against the goals (≤ 10 s, ≤ 2 GB).
+    Merge(super::bench_merge::MergeArgs),
 }
 
 #[derive(Debug, Args)]
@@ -48,8 +51,14 @@ pub struct StreamArgs {
 }
 
 /// Runs a `bench` subcommand.
-pub fn run(command: &BenchCommand, settings: &Settings, out: &mut dyn Write) -> anyhow::Result<()> {
+pub fn run(
+    command: &BenchCommand,
+    settings: &Settings,
+    config: Option<&std::path::Path>,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
     match command {
+        BenchCommand::Merge(args) => super::bench_merge::run(args, config, out),
         BenchCommand::Stream(args) => {
             let runtime = tokio::runtime::Builder::new_multi_thread()
                 .enable_all()

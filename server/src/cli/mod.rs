@@ -1,6 +1,7 @@
 //! The `mendcell` command line.
 
 pub mod bench;
+pub mod bench_merge;
 pub mod demo;
 pub mod gcode;
 pub mod inspect;
@@ -129,7 +130,10 @@ pub enum Command {
     /// simulated views/view_NN.ply (scanner frame), plan.json and truth.json
     /// (the part's pose, the damage and its missing volume).
     Synth(synth::SynthArgs),
-    /// Benchmarks: `bench stream --lines N --controller kflop|grbl`.
+    /// Benchmarks that need the whole command: `bench stream --lines N
+    /// --controller kflop|grbl` (streaming into a simulated controller),
+    /// `bench merge` (six full frames through `mendcell merge`, time and
+    /// peak memory).
     Bench {
         #[command(subcommand)]
         command: bench::BenchCommand,
@@ -269,7 +273,10 @@ pub fn main() -> ExitCode {
             repair::run_merge(&plan, &path, refine, &settings, &mut out),
         ),
         Command::Sim => not_built("sim", 7),
-        Command::Bench { command } => report("bench", bench::run(&command, &settings, &mut out)),
+        Command::Bench { command } => report(
+            "bench",
+            bench::run(&command, &settings, cli.config.as_deref(), &mut out),
+        ),
         Command::Synth(args) => report("synth", synth::run(&args, &mut out)),
         Command::Toolpath(args) => report("toolpath", toolpath::run(&args, &settings, &mut out)),
         Command::Gcode { command } => gcode::run(&command, &mut out),
