@@ -456,7 +456,7 @@ async fn every_route_is_in_the_openapi_document() {
     let doc: Value = r.json().await.unwrap();
     assert!(doc["openapi"].as_str().unwrap().starts_with("3."));
     let routes = mendcell::http::routes();
-    assert_eq!(routes.len(), 11);
+    assert_eq!(routes.len(), 14);
     for (method, path) in routes {
         assert!(
             doc["paths"][path][method.to_lowercase()].is_object(),

@@ -339,6 +339,8 @@ pub struct CellStatus {
     pub running_jobs: Vec<i64>,
     /// Hardware drivers (issue #7); `none` in this build.
     pub hardware: String,
+    /// The devices' latest status (default until the cell is wired in).
+    pub snapshot: crate::hardware::CellSnapshot,
 }
 
 /// Cell status.
@@ -352,6 +354,7 @@ pub async fn cell_status(
     Ok(Json(CellStatus {
         running_jobs: state.runner.running_jobs().await,
         hardware: "none".into(),
+        snapshot: crate::hardware::CellSnapshot::default(),
     }))
 }
 

@@ -4,10 +4,12 @@
 //! `{"error": {"code": "...", "message": "..."}}`.
 
 mod auth;
+mod display;
 mod error;
 mod events;
 mod jobs;
 pub mod openapi;
+pub mod web;
 
 use std::sync::Arc;
 
@@ -54,6 +56,13 @@ fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
         ("GET", "/api/v1/cell/status", get(jobs::cell_status)),
         ("POST", "/api/v1/cell/estop", post(jobs::estop)),
         ("GET", "/api/v1/events", get(events::events)),
+        ("GET", "/", get(web::index)),
+        ("GET", "/assets/{*path}", get(web::asset)),
+        (
+            "GET",
+            "/api/v1/jobs/{id}/artifacts/{artifact_id}/display",
+            get(display::display_artifact),
+        ),
     ]
 }
 

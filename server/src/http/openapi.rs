@@ -3,7 +3,7 @@
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use super::{auth, events, jobs};
+use super::{auth, display, events, jobs, web};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -20,6 +20,9 @@ use super::{auth, events, jobs};
         jobs::cell_status,
         jobs::estop,
         events::events,
+        web::index,
+        web::asset,
+        display::display_artifact,
     ),
     components(schemas(crate::events::CellEvent, crate::auth::Role)),
     modifiers(&Security),

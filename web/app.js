@@ -1,0 +1,663 @@
+// The mendcell dashboard (issue #8). Plain ES modules, no build step: the
+// daemon serves these files from the binary. Views are hash routes
+// (#/cell, #/jobs, #/new, #/jobs/<id>, #/login), so reloading any page works
+// without server-side routes. Live data comes over the WebSocket
+// (/api/v1/events); REST fills each page when it opens.
+import { JobViewer, decodeDisplay, heatGradientCss } from '/assets/viewer.js';
+
+const $ = (sel, root = document) => root.querySelector(sel);
+const view = $('#view');
+
+// ---------- helpers ----------
+function h(tag, attrs = {}, ...children) {
+  const el = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (v === undefined || v === null || v === false) continue;
+    if (k.startsWith('on')) el.addEventListener(k.slice(2), v);
+    else if (k === 'class') el.className = v;
+    else if (k === 'text') el.textContent = v;
+    else el.setAttribute(k, v === true ? '' : v);
+  }
+  for (const c of children.flat()) {
+    if (c === null || c === undefined || c === false) continue;
+    el.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  }
+  return el;
+}
+const fmt = (v, digits = 3) => (typeof v === 'number' && Number.isFinite(v) ? v.toFixed(digits) : '—');
+const esc = (s) => String(s);
+
+function age(iso) {
+  const s = Math.max(0, (Date.now() - Date.parse(iso)) / 1000);
+  if (!Number.isFinite(s)) return '—';
+  if (s < 60) return `${Math.floor(s)} s ago`;
+  if (s < 3600) return `${Math.floor(s / 60)} min ago`;
+  if (s < 86400) return `${Math.floor(s / 3600)} h ago`;
+  return `${Math.floor(s / 86400)} d ago`;
+}
+function duration(s) {
+  if (!Number.isFinite(s)) return '—';
+  if (s < 90) return `${s.toFixed(0)} s`;
+  if (s < 5400) return `${(s / 60).toFixed(1)} min`;
+  return `${(s / 3600).toFixed(2)} h`;
+}
+function bytes(n) {
+  if (n < 1024) return `${n} B`;
+  if (n < 1 << 20) return `${(n / 1024).toFixed(1)} KiB`;
+  return `${(n / (1 << 20)).toFixed(1)} MiB`;
+}
+function stateClass(state) {
+  const name = state.split(':')[0];
+  return { failed: 'bad', aborted: 'bad', interrupted: 'warn', awaiting_approval: 'warn', paused: 'warn',
+    running: 'info', printed: 'ok' }[name] ?? '';
+}
+const badge = (text, cls = '') => h('span', { class: `badge ${cls}`, text });
+
+// ---------- errors: every API error is shown with its code and message ----------
+export class ApiError extends Error {
+  constructor(status, code, message) { super(message); this.status = status; this.code = code; }
+}
+function showError(what, err) {
+  const box = $('#errors');
+  const code = err instanceof ApiError ? ` (${err.status} ${err.code})` : '';
+  const el = h('div', { class: 'error', 'data-testid': 'error' },
+    h('b', { text: `${what} failed${code}:` }), h('span', { text: err.message }),
+    h('button', { type: 'button', onclick: () => el.remove(), text: 'Dismiss' }));
+  box.append(el);
+  while (box.children.length > 4) box.firstChild.remove();
+}
+function notice(text) {
+  const box = $('#notices');
+  const el = h('div', { class: 'notice' }, h('span', { text }),
+    h('button', { type: 'button', onclick: () => el.remove(), text: 'OK' }));
+  box.append(el);
+  while (box.children.length > 3) box.firstChild.remove();
+}
+
+async function api(method, path, body, opts = {}) {
+  const init = { method, credentials: 'same-origin', headers: {} };
+  if (body instanceof FormData) init.body = body;
+  else if (body !== undefined) { init.body = JSON.stringify(body); init.headers['content-type'] = 'application/json'; }
+  let res;
+  try { res = await fetch(path, init); } catch (e) {
+    throw new ApiError(0, 'network', `the daemon cannot be reached (${e.message}); check the cell's network`);
+  }
+  if (!res.ok) {
+    let code = 'http', message = `${res.status} ${res.statusText}`;
+    try { const j = await res.json(); code = j.error?.code ?? code; message = j.error?.message ?? message; } catch { /* not JSON */ }
+    if (res.status === 401 && !opts.noRedirect) { session.clear(); go('#/login'); }
+    throw new ApiError(res.status, code, message);
+  }
+  if (opts.raw) return res;
+  if (res.status === 204) return null;
+  return res.json();
+}
+
+// ---------- session: the cookie is HttpOnly; who and role are kept for the UI
+// (localStorage, so a second tab shares the login the cookie already carries) ----------
+const session = {
+  get() { try { return JSON.parse(localStorage.getItem('mendcell.user')); } catch { return null; } },
+  set(u) { localStorage.setItem('mendcell.user', JSON.stringify(u)); },
+  clear() { localStorage.removeItem('mendcell.user'); },
+  canOperate() { const u = this.get(); return !!u && (u.role === 'operator' || u.role === 'admin'); },
+};
+
+function applyRole() {
+  const u = session.get();
+  $('#nav').hidden = !u;
+  $('#cellbar').hidden = !u;
+  $('#estop').hidden = !u;
+  $('#who').textContent = u ? `${u.name} · ${u.role}` : '';
+  for (const el of document.querySelectorAll('[data-needs="operator"]')) el.hidden = !session.canOperate();
+}
+
+// ---------- live feed ----------
+const live = {
+  ws: null, topics: new Set(['jobs', 'cell']), handlers: new Set(), retry: 500, snapshot: null,
+  connect() {
+    if (this.ws || !session.get()) return;
+    const proto = location.protocol === 'https:' ? 'wss' : 'ws';
+    const ws = new WebSocket(`${proto}://${location.host}/api/v1/events?topics=${[...this.topics].join(',')}`);
+    this.ws = ws;
+    ws.onopen = () => { this.retry = 500; setLive(true); };
+    ws.onmessage = (m) => {
+      let ev; try { ev = JSON.parse(m.data); } catch { return; }
+      if (ev.type === 'cell_status') { this.snapshot = ev.snapshot; updateCellBar(ev.snapshot); }
+      if (ev.type === 'fault') showError(`${ev.device} fault`, new Error(ev.message));
+      if (ev.type === 'e_stop') notice(`E-stop pressed by ${ev.by}`);
+      if (ev.type === 'error') showError('Live feed', new Error(ev.error?.message ?? 'error'));
+      for (const f of this.handlers) f(ev);
+    };
+    ws.onclose = (e) => {
+      this.ws = null; setLive(false);
+      if (!session.get()) return;
+      if (e.code === 4000) notice('The live feed fell behind and reconnected; the page was refreshed.');
+      setTimeout(() => { this.connect(); if (e.code === 4000) route(); }, this.retry);
+      this.retry = Math.min(this.retry * 2, 10000);
+    };
+  },
+  subscribe(topic) {
+    this.topics.add(topic);
+    if (this.ws?.readyState === WebSocket.OPEN) this.ws.send(JSON.stringify({ subscribe: [topic] }));
+  },
+  unsubscribe(topic) {
+    if (topic === 'jobs' || topic === 'cell') return;
+    this.topics.delete(topic);
+    if (this.ws?.readyState === WebSocket.OPEN) this.ws.send(JSON.stringify({ unsubscribe: [topic] }));
+  },
+  close() { if (this.ws) { this.ws.onclose = null; this.ws.close(); this.ws = null; } },
+};
+function setLive(on) { document.body.dataset.live = on ? 'on' : 'off'; }
+
+function updateCellBar(s) {
+  if (!s) return;
+  const m = s.motion ?? {}, t = s.torch ?? {}, p = m.position ?? {};
+  const st = $('#cellbar-state');
+  st.textContent = s.estop ? 'E-STOP latched' : (m.connected ? m.state : 'motion disconnected');
+  st.className = `badge ${s.estop ? 'bad' : m.state === 'running' ? 'info' : m.state === 'alarm' ? 'bad' : ''}`;
+  $('#cellbar-pos').textContent = `X ${fmt(p.x, 2)}  Y ${fmt(p.y, 2)}  Z ${fmt(p.z, 2)}  A ${fmt(p.a, 1)}°  B ${fmt(p.b, 1)}°`;
+  const arc = $('#cellbar-arc');
+  arc.textContent = t.arc ? 'ARC ON' : 'arc off';
+  arc.className = `badge ${t.arc ? 'on' : ''}`;
+}
+
+// ---------- e-stop: on every page, any role ----------
+$('#estop').addEventListener('click', async () => {
+  try {
+    const r = await api('POST', '/api/v1/cell/estop');
+    notice(r.aborted.length ? `E-stop: motion and arc stopped; aborted job ${r.aborted.join(', ')}` : 'E-stop: motion and arc stopped');
+    refreshCell();
+    if (current?.refresh) current.refresh();
+  } catch (e) { showError('E-stop', e); }
+});
+
+async function refreshCell() {
+  try {
+    const s = await api('GET', '/api/v1/cell/status');
+    live.snapshot = s.snapshot; updateCellBar(s.snapshot);
+    return s;
+  } catch (e) { showError('Cell status', e); return null; }
+}
+
+// ---------- router ----------
+let current = null;
+function go(hash) { if (location.hash !== hash) location.hash = hash; else route(); }
+window.addEventListener('hashchange', () => route());
+
+async function route() {
+  if (current?.dispose) current.dispose();
+  current = null;
+  view.replaceChildren();
+  applyRole();
+  const hash = location.hash || '#/jobs';
+  if (!session.get() && hash !== '#/login') { go('#/login'); return; }
+  for (const a of document.querySelectorAll('#nav a')) a.classList.toggle('active', hash.startsWith(a.getAttribute('href')));
+  if (session.get()) live.connect();
+  let m;
+  if (hash === '#/login') current = loginView();
+  else if (hash === '#/cell') current = cellView();
+  else if (hash === '#/jobs') current = jobsView();
+  else if (hash === '#/new') current = newJobView();
+  else if ((m = hash.match(/^#\/jobs\/(\d+)$/))) current = jobView(Number(m[1]));
+  else { view.append(h('p', { text: `No page ${esc(hash)}.` }), h('a', { href: '#/jobs', text: 'Go to the jobs' })); }
+}
+
+// ---------- login ----------
+function loginView() {
+  live.close();
+  const err = h('p', { class: 'ro-note', 'data-testid': 'login-error' });
+  const form = h('form', { class: 'stack panel login', onsubmit: async (e) => {
+    e.preventDefault();
+    err.textContent = '';
+    const fd = new FormData(form);
+    try {
+      const u = await api('POST', '/api/v1/login', { name: fd.get('name'), password: fd.get('password') }, { noRedirect: true });
+      session.set(u);
+      go('#/cell');
+    } catch (ex) { err.textContent = `${ex.message}`; }
+  } },
+  h('h1', { text: 'Log in to the cell' }),
+  h('label', {}, 'User', h('input', { name: 'name', autocomplete: 'username', required: true })),
+  h('label', {}, 'Password', h('input', { name: 'password', type: 'password', autocomplete: 'current-password', required: true })),
+  h('button', { class: 'primary', type: 'submit', text: 'Log in' }), err);
+  view.append(form);
+  return {};
+}
+
+// ---------- cell ----------
+function yesno(v, on = 'on', off = 'off', cls = 'on') { return badge(v ? on : off, v ? cls : ''); }
+
+function cellPanels(s) {
+  const m = s.motion ?? {}, t = s.torch ?? {}, sc = s.scanner ?? {}, p = m.position ?? {};
+  const dev = (name, ok) => h('div', { class: 'row' }, h('span', { text: name }), badge(ok ? 'connected' : 'disconnected', ok ? 'ok' : 'bad'));
+  return [
+    h('section', { class: 'panel', 'data-testid': 'devices' }, h('h2', { text: 'Devices' }),
+      dev('Motion (KFLOP)', m.connected), dev('PTA torch bridge', t.connected), dev('Scanner', sc.connected),
+      h('dl', { class: 'kv' }, h('dt', { text: 'Cell' }), h('dd', { text: s.kind || '—' }),
+        h('dt', { text: 'E-stop' }), h('dd', {}, yesno(s.estop, 'LATCHED', 'clear', 'bad')),
+        h('dt', { text: 'Clearance unit' }), h('dd', { text: s.clearance_unit ?? '—' }),
+        h('dt', { text: 'Deposition armed' }), h('dd', {}, yesno(s.deposition_armed, 'armed', 'no')))),
+    h('section', { class: 'panel', 'data-testid': 'motion' }, h('h2', { text: 'Motion' }),
+      h('dl', { class: 'kv' },
+        h('dt', { text: 'State' }), h('dd', { 'data-testid': 'motion-state', text: m.state ?? '—' }),
+        ...['x', 'y', 'z'].flatMap((k) => [h('dt', { text: k.toUpperCase() }), h('dd', { class: 'mono', 'data-testid': `pos-${k}`, text: `${fmt(p[k])} mm` })]),
+        ...['a', 'b'].flatMap((k) => [h('dt', { text: `${k.toUpperCase()} (${k === 'a' ? 'yaw' : 'pitch'})` }), h('dd', { class: 'mono', 'data-testid': `pos-${k}`, text: `${fmt(p[k])}°` })]),
+        h('dt', { text: 'Feed' }), h('dd', { text: `${fmt(m.feed_mm_per_min, 0)} mm/min` }),
+        h('dt', { text: 'Spindle' }), h('dd', { 'data-testid': 'spindle', text: `${fmt(m.spindle_rpm, 0)} rpm` }),
+        h('dt', { text: 'Program' }), h('dd', { text: s.program ?? '—' }),
+        h('dt', { text: 'Program line' }), h('dd', { 'data-testid': 'program-line', text: m.program_line ?? '—' }),
+        h('dt', { text: 'Buffer' }), h('dd', { text: `${fmt((m.buffer_fill ?? 0) * 100, 0)} %` }),
+        h('dt', { text: 'Alarm' }), h('dd', { text: m.alarm ?? 'none' }))),
+    h('section', { class: 'panel', 'data-testid': 'torch' }, h('h2', { text: 'PTA torch' }),
+      h('dl', { class: 'kv' },
+        h('dt', { text: 'Arc current' }), h('dd', { 'data-testid': 'arc' }, yesno(t.arc)),
+        h('dt', { text: 'Pilot arc' }), h('dd', {}, yesno(t.pilot)),
+        h('dt', { text: 'Powder gas' }), h('dd', {}, yesno(t.powder)),
+        h('dt', { text: 'Current set-point' }), h('dd', { text: `${fmt(t.current_a, 1)} A (code ${t.current_code ?? '—'})` }),
+        h('dt', { text: 'Gas set-point' }), h('dd', { text: `${fmt(t.gas_l_per_min, 2)} l/min (code ${t.gas_code ?? '—'})` }),
+        h('dt', { text: 'Bridge watchdog' }), h('dd', { 'data-testid': 'watchdog' }, yesno(t.watchdog_tripped, 'TRIPPED: relays dropped', 'armed', 'bad')))),
+  ];
+}
+
+function cellView() {
+  const grid = h('div', { class: 'grid cols-3', 'data-testid': 'cell-panels' });
+  const running = h('p', { class: 'muted' });
+  view.append(h('h1', { text: 'Cell' }), running, grid);
+  const draw = (s) => grid.replaceChildren(...cellPanels(s));
+  refreshCell().then((s) => {
+    if (!s) return;
+    draw(s.snapshot);
+    running.textContent = s.running_jobs.length ? `Running: job ${s.running_jobs.join(', ')}` : 'No job is running.';
+  });
+  let last = 0;
+  const onEvent = (ev) => {
+    // 10 Hz in, at most 5 redraws a second out: a tablet keeps up.
+    if (ev.type === 'cell_status' && performance.now() - last > 200) { last = performance.now(); draw(ev.snapshot); }
+  };
+  live.handlers.add(onEvent);
+  return { dispose: () => live.handlers.delete(onEvent), refresh: () => refreshCell().then((s) => s && draw(s.snapshot)) };
+}
+
+// ---------- jobs ----------
+function jobsView() {
+  const body = h('tbody');
+  const filter = h('select', { 'aria-label': 'Filter by state', onchange: () => load() },
+    ...['', 'created', 'running', 'awaiting_approval', 'paused', 'failed', 'interrupted', 'printed', 'aborted']
+      .map((s) => h('option', { value: s, text: s || 'all states' })));
+  view.append(h('div', { class: 'row' }, h('h1', { text: 'Jobs' }), filter,
+    session.canOperate() ? h('a', { class: 'button primary', href: '#/new', text: 'New job' }) : h('span', { class: 'ro-note', text: 'viewer: read only' })),
+  h('div', { class: 'panel' }, h('table', { 'data-testid': 'jobs' },
+    h('thead', {}, h('tr', {}, ...['#', 'Name', 'State', 'By', 'Age'].map((t) => h('th', { text: t })))), body)));
+  let jobs = [];
+  const draw = () => body.replaceChildren(...(jobs.length ? jobs.map((j) => h('tr', { class: 'clickable', onclick: () => go(`#/jobs/${j.id}`) },
+    h('td', {}, h('a', { href: `#/jobs/${j.id}`, text: j.id })), h('td', { text: j.name }),
+    h('td', {}, badge(j.state, stateClass(j.state))), h('td', { text: j.created_by }),
+    h('td', { title: j.created_at, text: age(j.created_at) }))) : [h('tr', {}, h('td', { colspan: 5, class: 'muted', text: 'No jobs yet.' }))]));
+  async function load() {
+    try {
+      const q = filter.value ? `?state=${encodeURIComponent(filter.value)}` : '';
+      jobs = await api('GET', `/api/v1/jobs${q}`);
+      draw();
+    } catch (e) { showError('Loading the jobs', e); }
+  }
+  load();
+  const onEvent = (ev) => { if (ev.type === 'job_created' || ev.type === 'job_transition') load(); };
+  live.handlers.add(onEvent);
+  const timer = setInterval(draw, 10000);
+  return { dispose: () => { live.handlers.delete(onEvent); clearInterval(timer); }, refresh: load };
+}
+
+// Parameters a job carries, with their units (mm, degrees) in the names.
+const PARAMS = [
+  ['tool_diameter_mm', 'Milling tool diameter', 'mm', 6, 0.5, 50, 0.1],
+  ['clearance_angle_deg', 'Tool clearance angle', '°', 10, 0, 45, 0.5],
+  ['layer_height_mm', 'Deposition layer height', 'mm', 1.2, 0.1, 5, 0.05],
+  ['bead_width_mm', 'Bead width', 'mm', 4, 0.5, 20, 0.1],
+  ['stepover_mm', 'Milling stepover', 'mm', 2, 0.1, 20, 0.1],
+  ['allowance_mm', 'Machining allowance over the nominal', 'mm', 0.5, 0, 5, 0.05],
+];
+
+function newJobView() {
+  if (!session.canOperate()) {
+    view.append(h('p', { class: 'ro-note', text: 'A viewer account cannot create jobs; ask for an operator login.' }));
+    return {};
+  }
+  const form = h('form', { class: 'stack panel', 'data-testid': 'new-job', onsubmit: async (e) => {
+    e.preventDefault();
+    const fd = new FormData(form);
+    const params = {};
+    for (const [key, , , , min, max] of PARAMS) {
+      const v = Number(fd.get(key));
+      if (!Number.isFinite(v) || v < min || v > max) { showError('Creating the job', new Error(`${key} must be ${min} to ${max}`)); return; }
+      params[key] = v;
+      fd.delete(key);
+    }
+    const start = fd.get('start') === 'on';
+    fd.delete('start');
+    fd.set('parameters', JSON.stringify(params));
+    submit.disabled = true;
+    try {
+      const d = await api('POST', '/api/v1/jobs', fd);
+      if (start) await api('POST', `/api/v1/jobs/${d.job.id}/start`, { why: 'started from the dashboard on creation' });
+      go(`#/jobs/${d.job.id}`);
+    } catch (ex) { showError('Creating the job', ex); } finally { submit.disabled = false; }
+  } },
+  h('h1', { text: 'New repair job' }),
+  h('label', {}, 'Name', h('input', { name: 'name', placeholder: 'e.g. die 4711, worn edge', maxlength: 200 })),
+  h('label', {}, h('span', {}, 'Nominal CAD model ', h('span', { class: 'unit', text: '(STL, mm)' })),
+    h('input', { name: 'nominal', type: 'file', accept: '.stl,model/stl', required: true })),
+  h('div', { class: 'grid cols-2' }, ...PARAMS.map(([key, label, unit, def, min, max, step]) => h('label', {},
+    h('span', {}, `${label} `, h('span', { class: 'unit', text: `(${unit})` })),
+    h('input', { name: key, type: 'number', value: def, min, max, step, required: true, inputmode: 'decimal' })))),
+  h('label', { class: 'row' }, h('input', { name: 'start', type: 'checkbox', checked: true, style: 'width:24px;height:24px' }), 'Start scanning right away'));
+  const submit = h('button', { class: 'primary', type: 'submit', text: 'Create job' });
+  form.append(submit);
+  view.append(form);
+  return {};
+}
+
+// ---------- one job ----------
+const ACTIONS = {
+  created: ['start', 'abort'], running: ['pause', 'abort'], awaiting_approval: ['approve', 'abort'],
+  paused: ['resume', 'abort'], failed: ['retry', 'abort'], interrupted: ['retry', 'abort'],
+  scanned: ['start', 'abort'], aligned: ['start', 'abort'], extracted: ['start', 'abort'],
+  prepared: ['start', 'abort'], machined: ['start', 'abort'], printed: [], aborted: [],
+};
+const STEPS = ['scan', 'align', 'extract', 'prepare', 'machine', 'print'];
+
+/** The first value under a key matching `re`, searched depth first. */
+function findKey(obj, re, depth = 0) {
+  if (!obj || typeof obj !== 'object' || depth > 6) return undefined;
+  for (const [k, v] of Object.entries(obj)) if (re.test(k)) return v;
+  for (const v of Object.values(obj)) { const r = findKey(v, re, depth + 1); if (r !== undefined) return r; }
+  return undefined;
+}
+function flatMatrix(m) {
+  const flat = Array.isArray(m) ? m.flat(2) : null;
+  return flat && flat.length === 16 && flat.every(Number.isFinite) ? flat : null;
+}
+
+function drawHistogram(canvas, values, label) {
+  const ctx = canvas.getContext('2d');
+  const w = canvas.width = canvas.clientWidth * devicePixelRatio, hgt = canvas.height = canvas.clientHeight * devicePixelRatio;
+  ctx.clearRect(0, 0, w, hgt);
+  const v = values.filter(Number.isFinite);
+  if (!v.length) return;
+  const lo = Math.min(...v), hi = Math.max(...v), n = 30, bins = new Array(n).fill(0);
+  for (const x of v) bins[Math.min(n - 1, Math.floor(((x - lo) / (hi - lo || 1)) * n))]++;
+  const top = Math.max(...bins), pad = 22 * devicePixelRatio;
+  ctx.fillStyle = '#58a6ff';
+  bins.forEach((b, i) => { const bh = (b / top) * (hgt - 2 * pad); ctx.fillRect(i * (w / n) + 1, hgt - pad - bh, w / n - 2, bh); });
+  ctx.fillStyle = '#93a1b0'; ctx.font = `${12 * devicePixelRatio}px sans-serif`;
+  ctx.fillText(`${lo.toFixed(3)} mm`, 2, hgt - 4);
+  const r = `${hi.toFixed(3)} mm`; ctx.fillText(r, w - ctx.measureText(r).width - 2, hgt - 4);
+  ctx.fillText(`${label}: ${v.length} values, max bin ${top}`, 2, 14 * devicePixelRatio);
+}
+
+function drawLayers(canvas, layers, doneIdx) {
+  const ctx = canvas.getContext('2d');
+  const w = canvas.width = canvas.clientWidth * devicePixelRatio, hgt = canvas.height = canvas.clientHeight * devicePixelRatio;
+  ctx.clearRect(0, 0, w, hgt);
+  if (!layers.length) return;
+  const bw = w / layers.length, pad = 20 * devicePixelRatio;
+  layers.forEach((l, i) => {
+    const frac = doneIdx === null ? 0 : Math.min(1, Math.max(0, (doneIdx - l.first) / Math.max(1, l.last - l.first)));
+    ctx.fillStyle = '#2b3642'; ctx.fillRect(i * bw + 2, pad, bw - 4, hgt - 2 * pad);
+    ctx.fillStyle = frac >= 1 ? '#3fb950' : '#f5a623';
+    const fh = frac * (hgt - 2 * pad); ctx.fillRect(i * bw + 2, hgt - pad - fh, bw - 4, fh);
+  });
+  ctx.fillStyle = '#93a1b0'; ctx.font = `${12 * devicePixelRatio}px sans-serif`;
+  ctx.fillText(`${layers.length} layers, z ${layers[0].z.toFixed(2)} to ${layers[layers.length - 1].z.toFixed(2)} mm`, 2, 14 * devicePixelRatio);
+}
+
+/** Layers of a deposition toolpath: runs of feed vertices at one Z. */
+function layersOf(decoded) {
+  const { position, rapid } = decoded.buffers, out = [];
+  for (let i = 0; i < rapid.length; i++) {
+    if (rapid[i] > 0.5) continue;
+    const z = position[3 * i + 2], last = out[out.length - 1];
+    if (last && Math.abs(last.z - z) < 1e-3) last.last = i; else out.push({ z, first: i, last: i });
+  }
+  return out;
+}
+
+function jobView(id) {
+  live.subscribe(`job:${id}`);
+  let detail = null, viewer = null, disposed = false;
+  const displays = new Map(); // artifact id → decoded
+  const head = h('div', { class: 'row' });
+  const actions = h('div', { class: 'row', 'data-testid': 'actions' });
+  const progress = h('section', { class: 'panel', 'data-testid': 'progress', hidden: true });
+  const gate = h('section', { class: 'panel gate', 'data-testid': 'gate', hidden: true });
+  const timeline = h('tbody');
+  const artifactList = h('tbody');
+  const canvas = h('canvas', { class: 'viewer', 'data-testid': 'viewer' });
+  const colorbar = h('div', { class: 'colorbar', hidden: true, style: `background:${heatGradientCss()}` });
+  const colorLabels = h('div', { class: 'colorbar-labels', hidden: true });
+  const layerToggles = h('div', { class: 'layers', 'data-testid': 'layers' });
+  const viewNote = h('p', { class: 'muted', 'data-testid': 'viewer-note' });
+  const hist = h('canvas', { class: 'plot', 'data-testid': 'histogram' });
+  const histNote = h('p', { class: 'muted', text: 'The alignment report is not there yet.' });
+  const layersPlot = h('canvas', { class: 'plot', 'data-testid': 'layer-progress' });
+  const layersNote = h('p', { class: 'muted', text: 'No deposition program yet.' });
+  const verify = h('div', { 'data-testid': 'verification' });
+
+  view.append(head, actions, progress, gate,
+    h('div', { class: 'job-layout' },
+      h('div', { class: 'grid' },
+        h('section', { class: 'panel' }, h('h2', { text: '3D view' }),
+          h('div', { class: 'viewer-wrap' }, canvas, colorbar, colorLabels), layerToggles, viewNote),
+        h('div', { class: 'grid cols-2' },
+          h('section', { class: 'panel' }, h('h2', { text: 'Alignment residuals' }), hist, histNote),
+          h('section', { class: 'panel' }, h('h2', { text: 'Deposition layers' }), layersPlot, layersNote))),
+      h('div', { class: 'grid' },
+        h('section', { class: 'panel' }, h('h2', { text: 'Verification' }), verify),
+        h('section', { class: 'panel' }, h('h2', { text: 'Timeline' }), h('table', { 'data-testid': 'timeline' },
+          h('thead', {}, h('tr', {}, ...['When', 'Change', 'Who', 'Why'].map((t) => h('th', { text: t })))), timeline)),
+        h('section', { class: 'panel' }, h('h2', { text: 'Artifacts' }), h('table', { 'data-testid': 'artifacts' },
+          h('thead', {}, h('tr', {}, ...['Kind', 'File', 'Size'].map((t) => h('th', { text: t })))), artifactList)))));
+
+  try { viewer = new JobViewer(canvas); } catch (e) {
+    viewNote.textContent = `3D view unavailable: ${e.message} (WebGL is off in this browser).`;
+  }
+
+  const json = new Map(); // artifact id → parsed JSON
+  async function artifactJson(a) {
+    if (!json.has(a.id)) {
+      const r = await api('GET', `/api/v1/jobs/${id}/artifacts/${a.id}`, undefined, { raw: true });
+      json.set(a.id, await r.json());
+    }
+    return json.get(a.id);
+  }
+  async function display(a) {
+    if (!displays.has(a.id)) {
+      const r = await api('GET', `/api/v1/jobs/${id}/artifacts/${a.id}/display?max_points=150000`, undefined, { raw: true });
+      displays.set(a.id, decodeDisplay(await r.arrayBuffer()));
+    }
+    return displays.get(a.id);
+  }
+  const latest = (kind) => detail?.artifacts.filter((a) => a.kind === kind).at(-1);
+
+  // Which layers exist and how they look. The nominal is drawn moved onto
+  // the scan by the report's machine_from_nominal when there is one.
+  const LAYERS = [
+    ['merged_scan', 'Merged scan', { color: 0xc9d1d9, size: 1.2 }],
+    ['nominal', 'Nominal (aligned)', { color: 0x7d8590, opacity: 0.45 }],
+    ['damage', 'Damage heat map', { size: 2.5 }],
+    ['prepared', 'Prepared (milled)', { color: 0x3fb950, opacity: 0.6 }],
+    ['deposit', 'Deposit volume', { color: 0xf5a623, opacity: 0.7 }],
+    ['mill_program', 'Milling toolpath', { color: 0x58a6ff }],
+    ['deposit_program', 'Deposition toolpath', { color: 0xff7b72 }],
+  ];
+  const shown = new Map();
+  let report = null;
+
+  async function load3d() {
+    if (!viewer) return;
+    const rep = latest('report');
+    const wanted = LAYERS.map(([kind]) => latest(kind)).filter(Boolean);
+    // Fetch everything at once; add to the scene as it is in.
+    const [reportJson] = await Promise.all([
+      rep && !report ? artifactJson(rep).catch((e) => { showError('Reading the report', e); return null; }) : null,
+      ...wanted.map((a) => display(a).catch(() => null)),
+    ]);
+    if (reportJson) report = reportJson;
+    if (disposed) return;
+    const toggles = [];
+    for (const [kind, label, opts] of LAYERS) {
+      const a = latest(kind);
+      if (!a) continue;
+      // The nominal is re-placed once the report says where it sits.
+      const key = `${kind}:${a.id}:${kind === 'nominal' && report ? 'aligned' : ''}`;
+      if (!shown.has(kind) || shown.get(kind) !== key) {
+        try {
+          const d = await display(a);
+          if (disposed) return;
+          const o = { ...opts };
+          if (kind === 'nominal') { const m = flatMatrix(findKey(report, /^machine_from_nominal$/)); if (m) o.matrix = m; else o.opacity = 0.9; }
+          viewer.add(kind, d, o);
+          shown.set(kind, key);
+          if (kind === 'damage' && d.header.scalar) {
+            colorbar.hidden = false; colorLabels.hidden = false;
+            const { min, max, unit } = d.header.scalar;
+            colorLabels.replaceChildren(h('span', { text: `${max.toFixed(2)} ${unit ?? ''}` }),
+              h('span', { text: `${((min + max) / 2).toFixed(2)} ${unit ?? ''}` }), h('span', { text: `${min.toFixed(2)} ${unit ?? ''}` }));
+          }
+        } catch (e) { showError(`Showing ${a.name}`, e); continue; }
+      }
+      // Re-drawn on every job event: keep what the operator switched off.
+      const box = h('input', { type: 'checkbox', checked: viewer.isVisible(kind), onchange: () => viewer.setVisible(kind, box.checked) });
+      toggles.push(h('label', {}, box, label));
+    }
+    layerToggles.replaceChildren(...toggles);
+    const scan = latest('merged_scan') ? displays.get(latest('merged_scan').id) : null;
+    viewNote.textContent = scan ? `Scan: ${scan.header.count.toLocaleString()} of ${scan.header.source_count.toLocaleString()} points shown.` : 'The scan appears here once the part is scanned.';
+    // Residual histogram from the report.
+    const res = findKey(report, /residual/i);
+    const values = Array.isArray(res) ? res.flat() : Array.isArray(res?.values) ? res.values : Array.isArray(res?.residuals_mm) ? res.residuals_mm : null;
+    if (values && values.length) { histNote.textContent = ''; drawHistogram(hist, values.map(Number), 'point-to-plane residual'); }
+    else if (report) histNote.textContent = 'The report has no per-point residuals.';
+    updateLive(live.snapshot);
+  }
+
+  function updateLive(s) {
+    if (!s || !viewer) return;
+    const line = s.motion?.program_line;
+    const prog = s.job_id === id ? s.program ?? '' : '';
+    const key = /deposit/.test(prog) ? 'deposit_program' : /mill/.test(prog) ? 'mill_program' : null;
+    const idx = key && line ? viewer.showProgramLine(key, line) : viewer.showProgramLine(null, null);
+    const dep = latest('deposit_program') ? displays.get(latest('deposit_program').id) : null;
+    if (dep) {
+      const layers = layersOf(dep);
+      const printed = detail?.job.state === 'printed';
+      layersNote.textContent = key === 'deposit_program' ? `Depositing: program line ${line}` : printed ? `All ${layers.length} layers deposited` : `${layers.length} layers planned`;
+      drawLayers(layersPlot, layers, key === 'deposit_program' ? idx : (detail?.job.state === 'printed' ? Infinity : null));
+    }
+  }
+
+  async function drawGate() {
+    const st = detail.job.state;
+    if (!st.startsWith('awaiting_approval')) { gate.hidden = true; return; }
+    const step = st.split(':')[1];
+    const prog = latest(step === 'print' ? 'deposit_program' : 'mill_program');
+    const rows = [];
+    const add = (k, v) => rows.push(h('dt', { text: k }), h('dd', { text: v }));
+    const vol = findKey(report, /volume/i);
+    if (vol && typeof vol === 'object') {
+      for (const [k, v] of Object.entries(vol)) {
+        if (typeof v !== 'number') continue;
+        const [name, unit] = k.endsWith('_mm3') ? [k.slice(0, -4), ' mm³'] : k.endsWith('_mm') ? [k.slice(0, -3), ' mm'] : [k, ''];
+        add(`${name.replace(/_/g, ' ')} volume`.replace('volume volume', 'volume'), `${v.toFixed(1)}${unit}`);
+      }
+    }
+    if (typeof vol === 'number') add('Volume', `${vol.toFixed(1)} mm³`);
+    if (prog) {
+      try {
+        const d = await display(prog);
+        const p = d.header.program;
+        add('Toolpath', prog.name); add('Feed length', `${p.feed_length_mm.toFixed(1)} mm`);
+        add('Rapid length', `${p.rapid_length_mm.toFixed(1)} mm`); add('Estimated time', `${duration(p.estimated_time_s)} (lower bound)`);
+      } catch (e) { showError('Reading the toolpath', e); }
+    } else add('Toolpath', 'not generated yet');
+    const v = latest('verify') ?? latest('deviation_machined');
+    add('Verification', v ? v.name : 'none yet (the machined step verifies)');
+    const approve = h('button', { class: 'primary', type: 'button', 'data-testid': 'approve', disabled: !session.canOperate(),
+      onclick: () => act('approve', `approved from the dashboard after review of the ${step} plan`), text: `Approve ${step === 'print' ? 'deposition' : 'milling'}` });
+    gate.replaceChildren(h('h2', { text: `Operator gate: ${step === 'print' ? 'deposition' : 'milling'} waits for approval` }),
+      h('dl', { class: 'kv' }, ...rows), h('div', { class: 'row', style: 'margin-top:12px' }, approve,
+        session.canOperate() ? null : h('span', { class: 'ro-note', text: 'viewer: only an operator can approve' })));
+    gate.hidden = false;
+  }
+
+  async function drawVerification() {
+    const items = ['verify', 'deviation_machined', 'deviation_printed'].map(latest).filter((a) => a && /\.json$/.test(a.name));
+    if (!items.length) { verify.replaceChildren(h('p', { class: 'muted', text: 'No verification yet: the machined and printed steps re-scan and compare.' })); return; }
+    const out = [];
+    for (const a of items) {
+      try {
+        const j = await artifactJson(a);
+        const pass = findKey(j, /^(pass|passed|ok)$/);
+        const rows = ['mean', 'p95', 'max'].map((k) => { const v = findKey(j, new RegExp(`^${k}(_deviation)?(_mm)?$`)); return typeof v === 'number' ? `${k} ${v.toFixed(3)} mm` : null; }).filter(Boolean);
+        out.push(h('p', {}, h('b', { text: `${a.kind}: ` }), pass === undefined ? '' : badge(pass ? 'PASS' : 'FAIL', pass ? 'ok' : 'bad'), ` ${rows.join(', ')}`));
+      } catch (e) { showError(`Reading ${a.name}`, e); }
+    }
+    verify.replaceChildren(...out);
+  }
+
+  function drawProgress(ev) {
+    progress.hidden = false;
+    const pct = Math.round(ev.fraction * 100);
+    progress.replaceChildren(h('h2', { text: `Step ${ev.step}: ${ev.stage}` }),
+      h('div', { class: 'progress', role: 'progressbar', 'aria-valuenow': pct, 'aria-valuemin': 0, 'aria-valuemax': 100 },
+        h('div', { style: `width:${pct}%` })), h('p', { class: 'muted', text: `${pct} %` }));
+  }
+
+  async function act(action, why) {
+    try { detail = await api('POST', `/api/v1/jobs/${id}/${action}`, { why }); draw(); } catch (e) { showError(`${action[0].toUpperCase()}${action.slice(1)}`, e); }
+  }
+
+  function draw() {
+    const j = detail.job, name = j.state.split(':')[0];
+    head.replaceChildren(h('h1', { text: `Job ${j.id}: ${j.name}` }), badge(j.state, stateClass(j.state)),
+      h('span', { class: 'muted', text: `created ${age(j.created_at)} by ${j.created_by}` }),
+      h('span', { class: 'muted', text: Object.entries(j.parameters).map(([k, v]) => `${k} ${v}`).join(' · ') }));
+    const steps = STEPS.map((s) => {
+      const done = detail.transitions.some((t) => t.event === 'step_succeeded' && t.from_state === `running:${s}`);
+      return badge(s, done ? 'ok' : j.state.endsWith(`:${s}`) ? stateClass(j.state) || 'info' : '');
+    });
+    const can = session.canOperate();
+    actions.replaceChildren(h('div', { class: 'row', 'data-testid': 'steps' }, ...steps), h('span', { style: 'flex:1' }),
+      ...(ACTIONS[name] ?? []).map((a) => h('button', { type: 'button', class: a === 'abort' ? 'danger' : a === 'approve' ? 'primary' : '',
+        'data-action': a, disabled: !can, onclick: () => act(a, `${a} from the dashboard`), text: a[0].toUpperCase() + a.slice(1) })),
+      ...(can ? [] : [h('span', { class: 'ro-note', text: 'viewer: read only (e-stop works)' })]));
+    if (name !== 'running') progress.hidden = true;
+    timeline.replaceChildren(...detail.transitions.slice().reverse().map((t) => h('tr', {},
+      h('td', { title: t.at, class: 'nowrap', text: new Date(t.at).toLocaleTimeString([], { hour12: false }) }),
+      h('td', {}, t.from_state ? `${t.from_state} → ` : '', badge(t.to_state, stateClass(t.to_state))),
+      h('td', { class: 'nowrap', text: t.who }), h('td', { class: 'wrap', text: t.why }))));
+    artifactList.replaceChildren(...detail.artifacts.map((a) => h('tr', {},
+      h('td', { text: a.kind }), h('td', {}, h('a', { href: `/api/v1/jobs/${id}/artifacts/${a.id}`, download: a.name, text: a.name })),
+      h('td', { text: bytes(a.size) }))));
+    Promise.all([load3d().then(() => drawGate()), drawVerification()])
+      .then(() => viewer?.flush())
+      .then(() => { if (!disposed) document.body.dataset.jobReady = String(id); });
+  }
+
+  async function refresh() {
+    try { detail = await api('GET', `/api/v1/jobs/${id}`); if (!disposed) draw(); } catch (e) { showError(`Loading job ${id}`, e); }
+  }
+  refresh();
+  const onEvent = (ev) => {
+    if (ev.type === 'step_progress' && ev.job_id === id) drawProgress(ev);
+    if (ev.type === 'job_transition' && ev.job_id === id) refresh();
+    if (ev.type === 'cell_status') updateLive(ev.snapshot);
+  };
+  live.handlers.add(onEvent);
+  return {
+    refresh,
+    dispose: () => { disposed = true; delete document.body.dataset.jobReady; live.handlers.delete(onEvent); live.unsubscribe(`job:${id}`); viewer?.dispose(); },
+  };
+}
+
+window.mendcell = { api, session }; // for the console and the browser test
+route();
