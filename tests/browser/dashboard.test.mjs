@@ -465,10 +465,15 @@ try {
     await p.waitForFunction(() => document.body.dataset.jobReady, null, { timeout: 30000 });
     const ms = Date.now() - t0;
     const note = await p.textContent('[data-testid=viewer-note]');
-    const slow = await p.evaluate(() => performance.getEntriesByType('resource')
-      .filter((r) => r.duration > 50).map((r) => `${r.name.replace(location.origin, '')} ${r.duration.toFixed(0)} ms`));
+    const timing = await p.evaluate(() => {
+      const rs = performance.getEntriesByType('resource');
+      const display = rs.filter((r) => r.name.includes('/display'));
+      const slowest = display.reduce((a, r) => (r.duration > a.duration ? r : a), { duration: 0, transferSize: 0 });
+      return { count: display.length, slowestMs: slowest.duration, bytes: display.reduce((s, r) => s + r.transferSize, 0),
+        three: rs.find((r) => r.name.includes('three.core.js'))?.duration ?? 0 };
+    });
     await p.close();
-    return `${ms} ms (${note}); slowest requests: ${slow.join(', ')}`;
+    return `${ms} ms (${note}); ${timing.count} display requests, ${(timing.bytes / 1e6).toFixed(1)} MB, slowest ${timing.slowestMs.toFixed(0)} ms; three.core.js ${timing.three.toFixed(0)} ms`;
   }, ['views: job to the milling gate']);
   await step('views: both gates to printed', async () => {
     await page.click('[data-testid=approve]');

@@ -222,7 +222,7 @@ impl Writer {
     fn finish(self) -> Vec<u8> {
         // Serializing a struct of numbers and strings cannot fail.
         let mut json = serde_json::to_vec(&self.header).unwrap_or_default();
-        while json.len() % 4 != 0 {
+        while !json.len().is_multiple_of(4) {
             json.push(b' ');
         }
         let mut out = Vec::with_capacity(8 + json.len() + self.body.len());
@@ -264,8 +264,7 @@ pub fn encode(
                 let p = ply.cloud.points[index(i)];
                 xyz.extend_from_slice(&[p.x as f32, p.y as f32, p.z as f32]);
             }
-            let scalar = vertex_scalar(bytes, &ply.header, &options.scalar)
-                .map_err(|detail| unreadable(detail))?;
+            let scalar = vertex_scalar(bytes, &ply.header, &options.scalar).map_err(&unreadable)?;
             let mut w = Writer::new("points", name, n);
             w.header.decimated = keep < n;
             w.positions(&xyz);
