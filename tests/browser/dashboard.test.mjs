@@ -432,6 +432,8 @@ try {
     check(ink > total * 0.02, `the 3D view drew only ${ink} pixels`);
     check(await inkOf(page, '[data-testid=histogram]') > 500, 'the residual histogram is empty');
     check(await page.isVisible('.colorbar'), 'no colour bar for the damage heat map');
+    const overflow = await page.evaluate(() => document.documentElement.scrollWidth - window.innerWidth);
+    check(overflow <= 0, `the job page is ${overflow} px wider than 1280`);
     const gate = await page.textContent('[data-testid=gate]');
     check(/Feed length/.test(gate) && /Estimated time/.test(gate), `the gate shows: ${gate}`);
     await shot(page, '20-views-gate-machine.png');
@@ -457,23 +459,25 @@ try {
     return names.join(', ');
   }, ['views: job to the milling gate']);
   await step('views: first load of the job page (150k-point scan)', async () => {
-    // Issue #8 bar: ≤ 1.5 s on loopback. Printed here; the CI box is loaded.
-    const p = await ctx.newPage();
+    // Issue #8 bar: ≤ 1.5 s on loopback. Printed here, not asserted (the CI
+    // box is loaded). A fresh browser context: nothing of the job is cached;
+    // the dashboard's own files are (the technician logged in first).
+    const cold = await browser.newContext({ viewport: { width: 1280, height: 800 } });
+    const p = await cold.newPage();
     watch(p, 'first-load');
+    await login(p, base, 'op');
     const t0 = Date.now();
     await p.goto(`${base}/#/jobs/${fid}`);
     await p.waitForFunction(() => document.body.dataset.jobReady, null, { timeout: 30000 });
     const ms = Date.now() - t0;
     const note = await p.textContent('[data-testid=viewer-note]');
     const timing = await p.evaluate(() => {
-      const rs = performance.getEntriesByType('resource');
-      const display = rs.filter((r) => r.name.includes('/display'));
-      const slowest = display.reduce((a, r) => (r.duration > a.duration ? r : a), { duration: 0, transferSize: 0 });
-      return { count: display.length, slowestMs: slowest.duration, bytes: display.reduce((s, r) => s + r.transferSize, 0),
-        three: rs.find((r) => r.name.includes('three.core.js'))?.duration ?? 0 };
+      const display = performance.getEntriesByType('resource').filter((r) => r.name.includes('/display'));
+      const slowest = display.reduce((a, r) => (r.duration > a.duration ? r : a), { duration: 0 });
+      return { count: display.length, slowestMs: slowest.duration, bytes: display.reduce((s, r) => s + r.encodedBodySize, 0) };
     });
-    await p.close();
-    return `${ms} ms (${note}); ${timing.count} display requests, ${(timing.bytes / 1e6).toFixed(1)} MB, slowest ${timing.slowestMs.toFixed(0)} ms; three.core.js ${timing.three.toFixed(0)} ms`;
+    await cold.close();
+    return `${ms} ms (${note}); ${timing.count} display requests, ${(timing.bytes / 1e6).toFixed(1)} MB, slowest ${timing.slowestMs.toFixed(0)} ms`;
   }, ['views: job to the milling gate']);
   await step('views: both gates to printed', async () => {
     await page.click('[data-testid=approve]');
