@@ -122,7 +122,7 @@ const live = {
     ws.onopen = () => { this.retry = 500; setLive(true); };
     ws.onmessage = (m) => {
       let ev; try { ev = JSON.parse(m.data); } catch { return; }
-      if (ev.type === 'cell_status') { this.snapshot = ev.snapshot; updateCellBar(ev.snapshot); }
+      if (ev.type === 'cell_status') takeSnapshot(ev.snapshot);
       if (ev.type === 'fault') showError(`${ev.device} fault`, new Error(ev.message));
       if (ev.type === 'e_stop') notice(`E-stop pressed by ${ev.by}`);
       if (ev.type === 'error') showError('Live feed', new Error(ev.error?.message ?? 'error'));
@@ -149,6 +149,16 @@ const live = {
 };
 function setLive(on) { document.body.dataset.live = on ? 'on' : 'off'; }
 
+// Snapshots come over two paths (REST on page load, WebSocket at 10 Hz); the
+// newest by its own clock wins, so a slow REST answer never undoes a live one.
+function takeSnapshot(s) {
+  if (!s) return false;
+  if (live.snapshot && (s.time_ms ?? 0) < (live.snapshot.time_ms ?? 0)) return false;
+  live.snapshot = s;
+  updateCellBar(s);
+  return true;
+}
+
 function updateCellBar(s) {
   if (!s) return;
   const m = s.motion ?? {}, t = s.torch ?? {}, p = m.position ?? {};
@@ -174,8 +184,8 @@ $('#estop').addEventListener('click', async () => {
 async function refreshCell() {
   try {
     const s = await api('GET', '/api/v1/cell/status');
-    live.snapshot = s.snapshot; updateCellBar(s.snapshot);
-    return s;
+    takeSnapshot(s.snapshot);
+    return { ...s, snapshot: live.snapshot };
   } catch (e) { showError('Cell status', e); return null; }
 }
 
@@ -453,11 +463,11 @@ function jobView(id) {
       h('div', { class: 'grid' },
         h('section', { class: 'panel' }, h('h2', { text: 'Verification' }), verify),
         h('section', { class: 'panel' }, h('h2', { text: 'Timeline' }), h('table', { 'data-testid': 'timeline' },
-          h('thead', {}, h('tr', {}, ...['When', 'Change', 'Who', 'Why'].map((t) => h('th', { text: t })))), timeline)),
+          h('thead', {}, h('tr', {}, ...['When / who', 'Change', 'Why'].map((t) => h('th', { text: t })))), timeline)),
         h('section', { class: 'panel' }, h('h2', { text: 'Artifacts' }), h('table', { 'data-testid': 'artifacts' },
           h('thead', {}, h('tr', {}, ...['Kind', 'File', 'Size'].map((t) => h('th', { text: t })))), artifactList)))));
 
-  try { viewer = new JobViewer(canvas); } catch (e) {
+  try { viewer = new JobViewer(canvas); window.mendcell.viewer = viewer; } catch (e) {
     viewNote.textContent = `3D view unavailable: ${e.message} (WebGL is off in this browser).`;
   }
 
@@ -632,9 +642,10 @@ function jobView(id) {
       ...(can ? [] : [h('span', { class: 'ro-note', text: 'viewer: read only (e-stop works)' })]));
     if (name !== 'running') progress.hidden = true;
     timeline.replaceChildren(...detail.transitions.slice().reverse().map((t) => h('tr', {},
-      h('td', { title: t.at, class: 'nowrap', text: new Date(t.at).toLocaleTimeString([], { hour12: false }) }),
+      h('td', { title: t.at, class: 'nowrap' }, new Date(t.at).toLocaleTimeString([], { hour12: false }),
+        h('br'), h('span', { class: 'muted', text: t.who })),
       h('td', {}, t.from_state ? `${t.from_state} → ` : '', badge(t.to_state, stateClass(t.to_state))),
-      h('td', { class: 'nowrap', text: t.who }), h('td', { class: 'wrap', text: t.why }))));
+      h('td', { class: 'wrap', text: t.why }))));
     artifactList.replaceChildren(...detail.artifacts.map((a) => h('tr', {},
       h('td', { text: a.kind }), h('td', {}, h('a', { href: `/api/v1/jobs/${id}/artifacts/${a.id}`, download: a.name, text: a.name })),
       h('td', { text: bytes(a.size) }))));
@@ -655,7 +666,7 @@ function jobView(id) {
   live.handlers.add(onEvent);
   return {
     refresh,
-    dispose: () => { disposed = true; delete document.body.dataset.jobReady; live.handlers.delete(onEvent); live.unsubscribe(`job:${id}`); viewer?.dispose(); },
+    dispose: () => { disposed = true; delete document.body.dataset.jobReady; live.handlers.delete(onEvent); live.unsubscribe(`job:${id}`); viewer?.dispose(); delete window.mendcell.viewer; },
   };
 }
 

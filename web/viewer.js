@@ -169,10 +169,10 @@ export class JobViewer {
     this.box = box;
     const size = box.getSize(new THREE.Vector3()).length() || 1;
     const center = box.getCenter(new THREE.Vector3());
-    this.marker.scale.setScalar(size / 120);
+    this.marker.scale.setScalar(size / 50);
     if (first) {
       this.controls.target.copy(center);
-      this.camera.position.copy(center).add(new THREE.Vector3(0.9, -1.3, 0.9).multiplyScalar(size));
+      this.camera.position.copy(center).add(new THREE.Vector3(0.55, -0.8, 0.6).multiplyScalar(size));
       this.camera.near = size / 1000; this.camera.far = size * 100;
       this.camera.updateProjectionMatrix();
       this.controls.update();

@@ -10,11 +10,15 @@
 //! `distance_mm`; the prepared and deposit volumes are boxes around it; the
 //! toolpaths are rasters over it. Every file is in the format and under the
 //! artifact kind the real steps use, so every view of the job page has data.
+//! The machine and print steps "run" their program: they publish a
+//! `cell_status` snapshot per move (position, program line, spindle or arc)
+//! as the cell does, and the e-stop stops them with the arc off.
 
 use std::f64::consts::PI;
 use std::fmt::Write as _;
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use futures_util::future::BoxFuture;
@@ -22,12 +26,97 @@ use mend_geometry::io::{PlyWriteOptions, StlFormat};
 use mend_geometry::math::{Matrix4, Point3, Vector3};
 use mend_geometry::{PointCloud, TriMesh};
 use mendcell::app::{shutdown_signal, Application};
+use mendcell::events::CellEvent;
+use mendcell::hardware::{AxesPosition, CellSnapshot, MotionState};
+use mendcell::jobs::Runner;
 use mendcell::jobs::runner::{NewArtifact, StepError};
 use mendcell::jobs::{Step, StepContext, StepExecutor, StepOutput};
 use mendcell::Settings;
 
 struct Fixture {
     points: usize,
+    /// Set once the daemon is built (the runner needs the executor first).
+    runner: Arc<OnceLock<Runner>>,
+    stopped: Arc<AtomicBool>,
+}
+
+fn now_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+/// The simulated cell at rest (after a program, or after the e-stop).
+fn idle(estop: bool, at: AxesPosition) -> CellSnapshot {
+    let mut s = CellSnapshot {
+        kind: "sim".into(),
+        estop,
+        time_ms: now_ms(),
+        ..CellSnapshot::default()
+    };
+    s.motion.connected = true;
+    s.motion.state = MotionState::Idle;
+    s.motion.position = at;
+    s.torch.connected = true;
+    s.scanner.connected = true;
+    s
+}
+
+/// "Runs" the step's program: one snapshot per move, 80 ms apart.
+async fn run_program(
+    ctx: &StepContext,
+    runner: Option<&Runner>,
+    stopped: &AtomicBool,
+) -> Result<(), StepError> {
+    let (kind, deposit) = if ctx.step == Step::Machine {
+        ("mill_program", false)
+    } else {
+        ("deposit_program", true)
+    };
+    let Some(a) = ctx.inputs.iter().rev().find(|a| a.kind == kind) else {
+        return Err(StepError(format!("the job has no {kind}")));
+    };
+    let path = ctx.artifacts.path_of(&a.sha256).map_err(|e| StepError(e.to_string()))?;
+    let text = std::fs::read_to_string(&path).map_err(|e| StepError(e.to_string()))?;
+    let program = mend_geometry::gcode::parse_program(&text, &Default::default())
+        .map_err(|e| StepError(e.to_string()))?;
+    let moves: Vec<_> = program.moves().copied().collect();
+    let mut at = AxesPosition::default();
+    for (i, m) in moves.iter().enumerate() {
+        if stopped.load(Ordering::SeqCst) {
+            return Err(StepError("stopped by e-stop".into()));
+        }
+        at = AxesPosition { x: m.end.x, y: m.end.y, z: m.end.z, a: m.end.a, b: m.end.b };
+        let mut s = idle(false, at);
+        s.motion.state = MotionState::Running;
+        s.motion.program_line = Some(m.line as u64);
+        s.motion.feed_mm_per_min = m.feed_mm_per_min.unwrap_or(5000.0);
+        s.program = Some(format!("job-{}/{}", ctx.job_id, a.name));
+        s.job_id = Some(ctx.job_id);
+        if deposit {
+            s.deposition_armed = true;
+            s.clearance_unit = mendcell::hardware::ClearanceUnit::Down;
+            s.torch.pilot = true;
+            s.torch.powder = true;
+            s.torch.arc = m.feed_mm_per_min.is_some();
+            s.torch.current_code = 20;
+            s.torch.current_a = 20.0;
+            s.torch.gas_code = 12;
+            s.torch.gas_l_per_min = 1.2;
+        } else {
+            s.motion.spindle_rpm = 8000.0;
+        }
+        if let Some(r) = runner {
+            r.announce(CellEvent::CellStatus { snapshot: s });
+        }
+        ctx.progress("running the program", i as f64 / moves.len().max(1) as f64);
+        tokio::time::sleep(Duration::from_millis(80)).await;
+    }
+    if let Some(r) = runner {
+        r.announce(CellEvent::CellStatus { snapshot: idle(false, at) });
+    }
+    Ok(())
 }
 
 /// Where the part sits on the table: 30° about Z, then moved.
@@ -303,7 +392,13 @@ fn make(step: Step, ctx: &StepContext, points: usize) -> Result<Vec<NewArtifact>
 impl StepExecutor for Fixture {
     fn run(&self, ctx: StepContext) -> BoxFuture<'static, Result<StepOutput, StepError>> {
         let points = self.points;
+        let runner = self.runner.clone();
+        let stopped = self.stopped.clone();
         Box::pin(async move {
+            if matches!(ctx.step, Step::Machine | Step::Print) {
+                stopped.store(false, Ordering::SeqCst);
+                run_program(&ctx, runner.get(), &stopped).await?;
+            }
             for (i, stage) in ["reading inputs", "computing", "writing"]
                 .iter()
                 .enumerate()
@@ -321,6 +416,12 @@ impl StepExecutor for Fixture {
         })
     }
     fn stop_hardware(&self) -> BoxFuture<'static, ()> {
+        self.stopped.store(true, Ordering::SeqCst);
+        if let Some(r) = self.runner.get() {
+            r.announce(CellEvent::CellStatus {
+                snapshot: idle(true, AxesPosition::default()),
+            });
+        }
         Box::pin(async {})
     }
 }
@@ -343,7 +444,14 @@ fn main() -> anyhow::Result<()> {
         }
     }
     tokio::runtime::Runtime::new()?.block_on(async {
-        let app = Application::build(settings, Arc::new(Fixture { points })).await?;
+        let runner = Arc::new(OnceLock::new());
+        let fixture = Fixture {
+            points,
+            runner: runner.clone(),
+            stopped: Arc::new(AtomicBool::new(false)),
+        };
+        let app = Application::build(settings, Arc::new(fixture)).await?;
+        let _ = runner.set(app.runner());
         println!("mendcell listening on http://{}", app.addr());
         app.run_until_stopped(shutdown_signal()).await?;
         Ok(())

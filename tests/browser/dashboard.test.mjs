@@ -11,8 +11,9 @@
 // Two daemons run in turn: the real `mendcell serve` (simulated cell and the
 // real steps: create → first gate → approve → position moves → e-stop), and
 // `examples/dashboard_fixture` (steps that make pipeline-shaped artifacts at
-// once, a 150k-point scan included) for every view of the job page, the
-// page's load time and both gates through to `printed`.
+// once, a 150k-point scan included, and "run" their programs as cell_status
+// snapshots) for every view of the job page, the page's load time, both
+// gates, the live position on the toolpath and the e-stop during deposition.
 //   MENDCELL_GATE_TIMEOUT_S=180                    (how long a job may take to reach the first gate)
 import { spawn, spawnSync } from 'node:child_process';
 import { mkdtempSync, mkdirSync, existsSync, rmSync, writeFileSync } from 'node:fs';
@@ -479,21 +480,41 @@ try {
     await cold.close();
     return `${ms} ms (${note}); ${timing.count} display requests, ${(timing.bytes / 1e6).toFixed(1)} MB, slowest ${timing.slowestMs.toFixed(0)} ms`;
   }, ['views: job to the milling gate']);
-  await step('views: both gates to printed', async () => {
+  await step('views: milling moves the position along the toolpath', async () => {
     await page.click('[data-testid=approve]');
+    await page.waitForFunction(() => window.mendcell.viewer?.marker.visible, null, { timeout: 15000 });
+    const first = await page.textContent('#cellbar-pos');
+    await page.waitForFunction((p0) => document.querySelector('#cellbar-pos').textContent !== p0, first, { timeout: 10000 });
+    const m1 = await page.evaluate(() => window.mendcell.viewer.marker.position.toArray());
+    await page.waitForTimeout(600);
+    const m2 = await page.evaluate(() => window.mendcell.viewer.marker.position.toArray());
+    check(m1.some((v, i) => Math.abs(v - m2[i]) > 1e-6), `the marker stayed at ${m1}`);
+    await shot(page, '22-views-milling.png');
+    const bar = await page.textContent('#cellbar-pos');
     await waitState(page, fid, 'awaiting_approval:print', 60000);
+    return `bar ${first} → ${bar}; marker ${m1.map((v) => v.toFixed(1))} → ${m2.map((v) => v.toFixed(1))}`;
+  }, ['views: job to the milling gate']);
+  await step('views: deposition gate, arc on, e-stop', async () => {
     await page.waitForSelector('[data-testid=gate]:not([hidden]) [data-testid=approve]', { timeout: 15000 });
     await page.waitForFunction(() => /PASS|FAIL/.test(document.querySelector('[data-testid=verification]')?.textContent ?? ''), null, { timeout: 15000 });
-    await shot(page, '22-views-gate-print.png');
+    await shot(page, '23-views-gate-print.png');
     await page.click('[data-testid=approve]');
-    await waitState(page, fid, 'printed', 60000);
-    await page.waitForFunction(() => document.querySelectorAll('[data-testid=timeline] tbody tr').length >= 15, null, { timeout: 15000 });
-    await page.waitForTimeout(300);
+    await page.waitForFunction(() => document.querySelector('#cellbar-arc').textContent === 'ARC ON', null, { timeout: 15000 });
+    await page.waitForTimeout(1200);
     check(await inkOf(page, '[data-testid=layer-progress]') > 500, 'the layer plot is empty');
-    await shot(page, '23-views-printed.png');
-    const who = (await job(page, fid)).transitions.filter((t) => t.event === 'approve').map((t) => t.who);
-    check(who.length === 2 && who.every((w) => w === 'user:op'), `approvals by ${who}`);
-  }, ['views: job to the milling gate']);
+    const layersNote = await page.textContent('[data-testid=layer-progress] ~ p');
+    await shot(page, '24-views-depositing.png');
+    await page.click('#estop');
+    await waitState(page, fid, 'aborted', 10000);
+    await page.waitForFunction(() => document.querySelector('#cellbar-arc').textContent === 'arc off', null, { timeout: 5000 });
+    const state = await page.textContent('#cellbar-state');
+    check(/E-STOP/.test(state), `the cell bar shows ${state}`);
+    await page.waitForSelector('[data-testid=timeline] tbody tr');
+    await shot(page, '25-views-after-estop.png');
+    const approvals = (await job(page, fid)).transitions.filter((t) => t.event === 'approve').map((t) => t.who);
+    check(approvals.length === 2 && approvals.every((w) => w === 'user:op'), `approvals by ${approvals}`);
+    return `${layersNote}; after e-stop: ${state}, arc off, job aborted`;
+  }, ['views: milling moves the position along the toolpath']);
   await ctx.close();
 } catch (e) {
   results.push({ name: 'views setup', status: 'FAIL', detail: e.message });
