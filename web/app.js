@@ -195,6 +195,7 @@ function go(hash) { if (location.hash !== hash) location.hash = hash; else route
 window.addEventListener('hashchange', () => route());
 
 async function route() {
+  performance.mark('route');
   if (current?.dispose) current.dispose();
   current = null;
   view.replaceChildren();
@@ -513,6 +514,7 @@ function jobView(id) {
     ]);
     if (reportJson) report = reportJson;
     if (disposed) return;
+    performance.mark('job:fetched');
     const toggles = [];
     for (const [kind, label, opts] of LAYERS) {
       const a = latest(kind);
@@ -540,6 +542,7 @@ function jobView(id) {
       toggles.push(h('label', {}, box, label));
     }
     layerToggles.replaceChildren(...toggles);
+    performance.mark('job:added');
     const scan = latest('merged_scan') ? displays.get(latest('merged_scan').id) : null;
     viewNote.textContent = scan ? `Scan: ${scan.header.count.toLocaleString()} of ${scan.header.source_count.toLocaleString()} points shown.` : 'The scan appears here once the part is scanned.';
     // Residual histogram from the report.
@@ -651,11 +654,11 @@ function jobView(id) {
       h('td', { text: bytes(a.size) }))));
     Promise.all([load3d().then(() => drawGate()), drawVerification()])
       .then(() => viewer?.flush())
-      .then(() => { if (!disposed) document.body.dataset.jobReady = String(id); });
+      .then(() => { performance.mark('job:drawn'); if (!disposed) document.body.dataset.jobReady = String(id); });
   }
 
   async function refresh() {
-    try { detail = await api('GET', `/api/v1/jobs/${id}`); if (!disposed) draw(); } catch (e) { showError(`Loading job ${id}`, e); }
+    try { detail = await api('GET', `/api/v1/jobs/${id}`); performance.mark('job:detail'); if (!disposed) draw(); } catch (e) { showError(`Loading job ${id}`, e); }
   }
   refresh();
   const onEvent = (ev) => {

@@ -28,8 +28,8 @@ use mend_geometry::{PointCloud, TriMesh};
 use mendcell::app::{shutdown_signal, Application};
 use mendcell::events::CellEvent;
 use mendcell::hardware::{AxesPosition, CellSnapshot, MotionState};
-use mendcell::jobs::Runner;
 use mendcell::jobs::runner::{NewArtifact, StepError};
+use mendcell::jobs::Runner;
 use mendcell::jobs::{Step, StepContext, StepExecutor, StepOutput};
 use mendcell::Settings;
 
@@ -77,7 +77,10 @@ async fn run_program(
     let Some(a) = ctx.inputs.iter().rev().find(|a| a.kind == kind) else {
         return Err(StepError(format!("the job has no {kind}")));
     };
-    let path = ctx.artifacts.path_of(&a.sha256).map_err(|e| StepError(e.to_string()))?;
+    let path = ctx
+        .artifacts
+        .path_of(&a.sha256)
+        .map_err(|e| StepError(e.to_string()))?;
     let text = std::fs::read_to_string(&path).map_err(|e| StepError(e.to_string()))?;
     let program = mend_geometry::gcode::parse_program(&text, &Default::default())
         .map_err(|e| StepError(e.to_string()))?;
@@ -87,7 +90,13 @@ async fn run_program(
         if stopped.load(Ordering::SeqCst) {
             return Err(StepError("stopped by e-stop".into()));
         }
-        at = AxesPosition { x: m.end.x, y: m.end.y, z: m.end.z, a: m.end.a, b: m.end.b };
+        at = AxesPosition {
+            x: m.end.x,
+            y: m.end.y,
+            z: m.end.z,
+            a: m.end.a,
+            b: m.end.b,
+        };
         let mut s = idle(false, at);
         s.motion.state = MotionState::Running;
         s.motion.program_line = Some(m.line as u64);
@@ -114,7 +123,9 @@ async fn run_program(
         tokio::time::sleep(Duration::from_millis(80)).await;
     }
     if let Some(r) = runner {
-        r.announce(CellEvent::CellStatus { snapshot: idle(false, at) });
+        r.announce(CellEvent::CellStatus {
+            snapshot: idle(false, at),
+        });
     }
     Ok(())
 }

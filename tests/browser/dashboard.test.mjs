@@ -464,9 +464,13 @@ try {
     // box is loaded). A fresh browser context: nothing of the job is cached;
     // the dashboard's own files are (the technician logged in first).
     const cold = await browser.newContext({ viewport: { width: 1280, height: 800 } });
+    const login0 = await cold.newPage();
+    watch(login0, 'first-load login');
+    await login(login0, base, 'op');
+    // A new tab straight to the job: a full page load (scripts from the
+    // HTTP cache, revalidated), every job file from the daemon.
     const p = await cold.newPage();
     watch(p, 'first-load');
-    await login(p, base, 'op');
     const t0 = Date.now();
     await p.goto(`${base}/#/jobs/${fid}`);
     await p.waitForFunction(() => document.body.dataset.jobReady, null, { timeout: 30000 });
@@ -475,10 +479,12 @@ try {
     const timing = await p.evaluate(() => {
       const display = performance.getEntriesByType('resource').filter((r) => r.name.includes('/display'));
       const slowest = display.reduce((a, r) => (r.duration > a.duration ? r : a), { duration: 0 });
-      return { count: display.length, slowestMs: slowest.duration, bytes: display.reduce((s, r) => s + r.encodedBodySize, 0) };
+      const mark = (n) => performance.getEntriesByName(n).at(-1)?.startTime;
+      return { count: display.length, slowestMs: slowest.duration, bytes: display.reduce((s, r) => s + r.encodedBodySize, 0),
+        marks: ['route', 'job:detail', 'job:fetched', 'job:added', 'job:drawn'].map((n) => `${n.replace('job:', '')} ${mark(n)?.toFixed(0)}`).join(', ') };
     });
     await cold.close();
-    return `${ms} ms (${note}); ${timing.count} display requests, ${(timing.bytes / 1e6).toFixed(1)} MB, slowest ${timing.slowestMs.toFixed(0)} ms`;
+    return `${ms} ms (${note}); ${timing.count} display requests, ${(timing.bytes / 1e6).toFixed(1)} MB, slowest ${timing.slowestMs.toFixed(0)} ms; ms since navigation start: ${timing.marks}`;
   }, ['views: job to the milling gate']);
   await step('views: milling moves the position along the toolpath', async () => {
     await page.click('[data-testid=approve]');
