@@ -240,11 +240,11 @@ function yesno(v, on = 'on', off = 'off', cls = 'on') { return badge(v ? on : of
 
 function cellPanels(s) {
   const m = s.motion ?? {}, t = s.torch ?? {}, sc = s.scanner ?? {}, p = m.position ?? {};
-  const dev = (name, ok) => h('div', { class: 'row' }, h('span', { text: name }), badge(ok ? 'connected' : 'disconnected', ok ? 'ok' : 'bad'));
+  const dev = (name, ok) => [h('dt', { text: name }), h('dd', {}, badge(ok ? 'connected' : 'disconnected', ok ? 'ok' : 'bad'))];
   return [
     h('section', { class: 'panel', 'data-testid': 'devices' }, h('h2', { text: 'Devices' }),
-      dev('Motion (KFLOP)', m.connected), dev('PTA torch bridge', t.connected), dev('Scanner', sc.connected),
-      h('dl', { class: 'kv' }, h('dt', { text: 'Cell' }), h('dd', { text: s.kind || '—' }),
+      h('dl', { class: 'kv' }, ...dev('Motion (KFLOP)', m.connected), ...dev('PTA torch bridge', t.connected),
+        ...dev('Scanner', sc.connected), h('dt', { text: 'Cell' }), h('dd', { text: s.kind || '—' }),
         h('dt', { text: 'E-stop' }), h('dd', {}, yesno(s.estop, 'LATCHED', 'clear', 'bad')),
         h('dt', { text: 'Clearance unit' }), h('dd', { text: s.clearance_unit ?? '—' }),
         h('dt', { text: 'Deposition armed' }), h('dd', {}, yesno(s.deposition_armed, 'armed', 'no')))),

@@ -57,7 +57,9 @@ export class JobViewer {
     this.layers = new Map();
     this.box = new THREE.Box3();
     this.marker = new THREE.Mesh(new THREE.SphereGeometry(1, 16, 12),
-      new THREE.MeshBasicMaterial({ color: 0xffdd00 }));
+      new THREE.MeshBasicMaterial({ color: 0xffdd00, depthTest: false }));
+    // Drawn last and through the volumes: the tool is inside the part.
+    this.marker.renderOrder = 999;
     this.marker.visible = false;
     this.scene.add(this.marker);
     this.resizeObserver = new ResizeObserver(() => this.resize());

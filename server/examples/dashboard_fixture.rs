@@ -63,7 +63,8 @@ fn idle(estop: bool, at: AxesPosition) -> CellSnapshot {
     s
 }
 
-/// "Runs" the step's program: one snapshot per move, 80 ms apart.
+/// "Runs" the step's program: one snapshot per move, 80 ms apart (200 ms
+/// when depositing).
 async fn run_program(
     ctx: &StepContext,
     runner: Option<&Runner>,
@@ -120,7 +121,8 @@ async fn run_program(
             r.announce(CellEvent::CellStatus { snapshot: s });
         }
         ctx.progress("running the program", i as f64 / moves.len().max(1) as f64);
-        tokio::time::sleep(Duration::from_millis(80)).await;
+        // Deposition is slower, so a test can look at the cell mid-program.
+        tokio::time::sleep(Duration::from_millis(if deposit { 200 } else { 80 })).await;
     }
     if let Some(r) = runner {
         r.announce(CellEvent::CellStatus {

@@ -510,6 +510,13 @@ try {
     check(await inkOf(page, '[data-testid=layer-progress]') > 500, 'the layer plot is empty');
     const layersNote = await page.textContent('[data-testid=layer-progress] ~ p');
     await shot(page, '24-views-depositing.png');
+    const cellPage = await ctx.newPage();
+    watch(cellPage, 'fixture cell');
+    await cellPage.goto(`${base}/#/cell`);
+    await cellPage.waitForFunction(() => /on/.test(document.querySelector('[data-testid=arc]')?.textContent ?? ''), null, { timeout: 10000 });
+    const line = await cellPage.textContent('[data-testid=program-line]');
+    await shot(cellPage, '24-views-cell-depositing.png');
+    await cellPage.close();
     await page.click('#estop');
     await waitState(page, fid, 'aborted', 10000);
     await page.waitForFunction(() => document.querySelector('#cellbar-arc').textContent === 'arc off', null, { timeout: 5000 });
@@ -519,7 +526,7 @@ try {
     await shot(page, '25-views-after-estop.png');
     const approvals = (await job(page, fid)).transitions.filter((t) => t.event === 'approve').map((t) => t.who);
     check(approvals.length === 2 && approvals.every((w) => w === 'user:op'), `approvals by ${approvals}`);
-    return `${layersNote}; after e-stop: ${state}, arc off, job aborted`;
+    return `${layersNote}; cell page showed arc on at line ${line}; after e-stop: ${state}, arc off, job aborted`;
   }, ['views: milling moves the position along the toolpath']);
   await ctx.close();
 } catch (e) {
