@@ -376,13 +376,15 @@ const ACTIONS = {
 };
 const STEPS = ['scan', 'align', 'extract', 'prepare', 'machine', 'print'];
 
-/** The first value under a key matching `re`, searched depth first. */
-function findKey(obj, re, depth = 0) {
+/** The first value under a key matching `re` (and passing `ok`), searched
+ *  this level first, then nested: report layouts differ between versions. */
+function findKey(obj, re, ok = () => true, depth = 0) {
   if (!obj || typeof obj !== 'object' || depth > 6) return undefined;
-  for (const [k, v] of Object.entries(obj)) if (re.test(k)) return v;
-  for (const v of Object.values(obj)) { const r = findKey(v, re, depth + 1); if (r !== undefined) return r; }
+  for (const [k, v] of Object.entries(obj)) if (re.test(k) && ok(v)) return v;
+  for (const v of Object.values(obj)) { const r = findKey(v, re, ok, depth + 1); if (r !== undefined) return r; }
   return undefined;
 }
+const numbers = (v) => Array.isArray(v) && v.length > 1 && v.every((x) => typeof x === 'number');
 function flatMatrix(m) {
   const flat = Array.isArray(m) ? m.flat(2) : null;
   return flat && flat.length === 16 && flat.every(Number.isFinite) ? flat : null;
@@ -394,7 +396,10 @@ function drawHistogram(canvas, values, label) {
   ctx.clearRect(0, 0, w, hgt);
   const v = values.filter(Number.isFinite);
   if (!v.length) return;
-  const lo = Math.min(...v), hi = Math.max(...v), n = 30, bins = new Array(n).fill(0);
+  // A loop, not Math.min(...v): a scan's residuals overflow the argument stack.
+  let lo = Infinity, hi = -Infinity;
+  for (const x of v) { if (x < lo) lo = x; if (x > hi) hi = x; }
+  const n = 30, bins = new Array(n).fill(0);
   for (const x of v) bins[Math.min(n - 1, Math.floor(((x - lo) / (hi - lo || 1)) * n))]++;
   const top = Math.max(...bins), pad = 22 * devicePixelRatio;
   ctx.fillStyle = '#58a6ff';
@@ -526,7 +531,7 @@ function jobView(id) {
           const d = await display(a);
           if (disposed) return;
           const o = { ...opts };
-          if (kind === 'nominal') { const m = flatMatrix(findKey(report, /^machine_from_nominal$/)); if (m) o.matrix = m; else o.opacity = 0.9; }
+          if (kind === 'nominal') { const m = flatMatrix(findKey(report, /^machine_from_nominal$/, (v) => !!flatMatrix(v))); if (m) o.matrix = m; else o.opacity = 0.9; }
           viewer.add(kind, d, o);
           shown.set(kind, key);
           if (kind === 'damage' && d.header.scalar) {
@@ -546,8 +551,8 @@ function jobView(id) {
     const scan = latest('merged_scan') ? displays.get(latest('merged_scan').id) : null;
     viewNote.textContent = scan ? `Scan: ${scan.header.count.toLocaleString()} of ${scan.header.source_count.toLocaleString()} points shown.` : 'The scan appears here once the part is scanned.';
     // Residual histogram from the report.
-    const res = findKey(report, /residual/i);
-    const values = Array.isArray(res) ? res.flat() : Array.isArray(res?.values) ? res.values : Array.isArray(res?.residuals_mm) ? res.residuals_mm : null;
+    // Per-point residuals: the first list of numbers under a "residual" key.
+    const values = findKey(report, /residual/i, numbers) ?? findKey(findKey(report, /residual/i), /./, numbers);
     if (values && values.length) { histNote.textContent = ''; drawHistogram(hist, values.map(Number), 'point-to-plane residual'); }
     else if (report) histNote.textContent = 'The report has no per-point residuals.';
     updateLive(live.snapshot);
@@ -609,8 +614,8 @@ function jobView(id) {
     for (const a of items) {
       try {
         const j = await artifactJson(a);
-        const pass = findKey(j, /^(pass|passed|ok)$/);
-        const rows = ['mean', 'p95', 'max'].map((k) => { const v = findKey(j, new RegExp(`^${k}(_deviation)?(_mm)?$`)); return typeof v === 'number' ? `${k} ${v.toFixed(3)} mm` : null; }).filter(Boolean);
+        const pass = findKey(j, /^(pass|passed|ok)$/, (v) => typeof v === 'boolean');
+        const rows = ['mean', 'p95', 'max'].map((k) => { const v = findKey(j, new RegExp(`^${k}(_deviation)?(_mm)?$`), (x) => typeof x === 'number'); return typeof v === 'number' ? `${k} ${v.toFixed(3)} mm` : null; }).filter(Boolean);
         out.push(h('p', {}, h('b', { text: `${a.kind}: ` }), pass === undefined ? '' : badge(pass ? 'PASS' : 'FAIL', pass ? 'ok' : 'bad'), ` ${rows.join(', ')}`));
       } catch (e) { showError(`Reading ${a.name}`, e); }
     }
