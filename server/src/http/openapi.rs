@@ -3,7 +3,7 @@
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use super::{auth, display, events, jobs, web};
+use super::{admin, auth, display, events, jobs, web};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -20,6 +20,11 @@ use super::{auth, display, events, jobs, web};
         jobs::cell_status,
         jobs::estop,
         events::events,
+        admin::list_tokens,
+        admin::create_token,
+        admin::delete_token,
+        admin::list_users,
+        admin::create_user,
         web::index,
         web::asset,
         display::display_artifact,
