@@ -500,24 +500,26 @@ function jobView(id) {
     ['merged_scan', 'Merged scan', { color: 0xc9d1d9, size: 1.2 }],
     ['nominal', 'Nominal (aligned)', { color: 0x7d8590, opacity: 0.45 }],
     ['damage', 'Damage heat map', { size: 2.5 }],
+    ['deviation_machined_cloud', 'Deviation after milling', { size: 2 }],
+    ['deviation_printed_cloud', 'Deviation after deposition', { size: 2 }],
     ['prepared', 'Prepared (milled)', { color: 0x3fb950, opacity: 0.6 }],
     ['deposit', 'Deposit volume', { color: 0xf5a623, opacity: 0.7 }],
     ['mill_program', 'Milling toolpath', { color: 0x58a6ff }],
     ['deposit_program', 'Deposition toolpath', { color: 0xff7b72 }],
   ];
   const shown = new Map();
-  let report = null;
+  let report = null, reportId = null; // report.json (extract) or alignment.json (align)
 
   async function load3d() {
     if (!viewer) return;
-    const rep = latest('report');
+    const rep = latest('report') ?? latest('alignment');
     const wanted = LAYERS.map(([kind]) => latest(kind)).filter(Boolean);
     // Fetch everything at once; add to the scene as it is in.
     const [reportJson] = await Promise.all([
-      rep && !report ? artifactJson(rep).catch((e) => { showError('Reading the report', e); return null; }) : null,
+      rep && rep.id !== reportId ? artifactJson(rep).catch((e) => { showError(`Reading ${rep.name}`, e); return null; }) : null,
       ...wanted.map((a) => display(a).catch(() => null)),
     ]);
-    if (reportJson) report = reportJson;
+    if (reportJson) { report = reportJson; reportId = rep.id; }
     if (disposed) return;
     performance.mark('job:fetched');
     const toggles = [];
@@ -525,7 +527,7 @@ function jobView(id) {
       const a = latest(kind);
       if (!a) continue;
       // The nominal is re-placed once the report says where it sits.
-      const key = `${kind}:${a.id}:${kind === 'nominal' && report ? 'aligned' : ''}`;
+      const key = `${kind}:${a.id}:${kind === 'nominal' ? reportId : ''}`;
       if (!shown.has(kind) || shown.get(kind) !== key) {
         try {
           const d = await display(a);
@@ -534,11 +536,15 @@ function jobView(id) {
           if (kind === 'nominal') { const m = flatMatrix(findKey(report, /^machine_from_nominal$/, (v) => !!flatMatrix(v))); if (m) o.matrix = m; else o.opacity = 0.9; }
           viewer.add(kind, d, o);
           shown.set(kind, key);
-          if (kind === 'damage' && d.header.scalar) {
+          if (d.header.scalar) {
+            // The colour bar belongs to the newest heat map (damage, then the re-scans).
             colorbar.hidden = false; colorLabels.hidden = false;
-            const { min, max, unit } = d.header.scalar;
-            colorLabels.replaceChildren(h('span', { text: `${max.toFixed(2)} ${unit ?? ''}` }),
-              h('span', { text: `${((min + max) / 2).toFixed(2)} ${unit ?? ''}` }), h('span', { text: `${min.toFixed(2)} ${unit ?? ''}` }));
+            const { min, max, unit, name } = d.header.scalar;
+            const u = unit ?? '';
+            colorbar.title = name;
+            colorLabels.replaceChildren(h('span', { text: `${max.toFixed(2)} ${u}` }),
+              h('span', { class: 'muted', text: name.replace(/_(mm|um)$/, '').replace(/_/g, ' ') }),
+              h('span', { text: `${((min + max) / 2).toFixed(2)} ${u}` }), h('span', { text: `${min.toFixed(2)} ${u}` }));
           }
         } catch (e) { showError(`Showing ${a.name}`, e); continue; }
       }
@@ -554,7 +560,12 @@ function jobView(id) {
     // Per-point residuals: the first list of numbers under a "residual" key.
     const values = findKey(report, /residual/i, numbers) ?? findKey(findKey(report, /residual/i), /./, numbers);
     if (values && values.length) { histNote.textContent = ''; drawHistogram(hist, values.map(Number), 'point-to-plane residual'); }
-    else if (report) histNote.textContent = 'The report has no per-point residuals.';
+    else if (report) {
+      // No per-point list in this report: show the alignment's figures.
+      const al = findKey(report, /^(alignment|final)$/, (v) => typeof v === 'object') ?? report;
+      const f = (k, d = 3) => (typeof al[k] === 'number' ? al[k].toFixed(d) : '—');
+      histNote.textContent = `RMS ${f('rms_mm')} mm, inliers ${typeof al.inlier_fraction === 'number' ? (al.inlier_fraction * 100).toFixed(1) : '—'} %, ${al.iterations ?? '—'} iterations, ${al.converged ? 'converged' : 'not converged'} (the report has no per-point residuals for a histogram)`;
+    }
     updateLive(live.snapshot);
   }
 
@@ -580,7 +591,12 @@ function jobView(id) {
     const prog = latest(step === 'print' ? 'deposit_program' : 'mill_program');
     const rows = [];
     const add = (k, v) => rows.push(h('dt', { text: k }), h('dd', { text: v }));
-    const vol = findKey(report, /volume/i);
+    const regions = findKey(report, /^regions$/, Array.isArray);
+    if (regions?.length) {
+      const sum = regions.reduce((t, r) => t + (typeof r.volume_mm3 === 'number' ? r.volume_mm3 : 0), 0);
+      add('Damage', `${sum.toFixed(1)} mm³ in ${regions.length} region${regions.length > 1 ? 's' : ''}`);
+    }
+    const vol = findKey(report, /^volumes?$/i);
     if (vol && typeof vol === 'object') {
       for (const [k, v] of Object.entries(vol)) {
         if (typeof v !== 'number') continue;
@@ -615,8 +631,11 @@ function jobView(id) {
       try {
         const j = await artifactJson(a);
         const pass = findKey(j, /^(pass|passed|ok)$/, (v) => typeof v === 'boolean');
-        const rows = ['mean', 'p95', 'max'].map((k) => { const v = findKey(j, new RegExp(`^${k}(_deviation)?(_mm)?$`), (x) => typeof x === 'number'); return typeof v === 'number' ? `${k} ${v.toFixed(3)} mm` : null; }).filter(Boolean);
-        out.push(h('p', {}, h('b', { text: `${a.kind}: ` }), pass === undefined ? '' : badge(pass ? 'PASS' : 'FAIL', pass ? 'ok' : 'bad'), ` ${rows.join(', ')}`));
+        const rows = ['mean', 'p95', 'max'].map((k) => { const v = findKey(j, new RegExp(`^${k}(_abs)?(_deviation)?(_mm)?$`), (x) => typeof x === 'number'); return typeof v === 'number' ? `${k} ${v.toFixed(3)} mm` : null; }).filter(Boolean);
+        const tol = findKey(j, /tolerance/, (x) => typeof x === 'number');
+        out.push(h('p', {}, h('b', { text: `${a.kind.replace('_', ' ')}${j.against ? ` (against ${j.against})` : ''}: ` }),
+          pass === undefined ? '' : badge(pass ? 'PASS' : 'FAIL', pass ? 'ok' : 'bad'),
+          ` ${rows.join(', ')}${tol !== undefined ? `; tolerance ${tol} mm` : ''}`));
       } catch (e) { showError(`Reading ${a.name}`, e); }
     }
     verify.replaceChildren(...out);

@@ -7,7 +7,7 @@
 //! (N points, default 150 000: the load-time case), a spherical dent
 //! pressed into its top face, moved by a known `machine_from_nominal` and
 //! given 0.02 mm of noise; the damage is the dent with its depth as
-//! `distance_mm`; the prepared and deposit volumes are boxes around it; the
+//! `depth_um` (as the cell executor writes it); the prepared and deposit volumes are boxes around it; the
 //! toolpaths are rasters over it. Every file is in the format and under the
 //! artifact kind the real steps use, so every view of the job page has data.
 //! The machine and print steps "run" their program: they publish a
@@ -335,11 +335,13 @@ fn make(step: Step, ctx: &StepContext, points: usize) -> Result<Vec<NewArtifact>
                 .map(|r| (0..4).map(|c| m[(r, c)]).collect())
                 .collect();
             let removed = PI * dent.radius.powi(2) * dent.depth / 2.0;
+            // The layout of `mendcell repair`'s report.json, plus per-point
+            // residuals (which the real report does not carry yet).
             let report = serde_json::json!({
                 "machine_from_nominal": rows,
-                "alignment": { "rms_mm": 0.012, "residuals_mm": residuals },
-                "regions": [{ "id": 0, "volume_mm3": removed, "table_a_deg": 0.0, "table_b_deg": 0.0 }],
-                "volumes": { "damage_mm3": removed, "prepared_mm3": removed * 1.8, "deposit_mm3": removed * 2.1 },
+                "alignment": { "rms_mm": 0.012, "inlier_fraction": 0.97, "iterations": 23, "converged": true, "residuals_mm": residuals },
+                "damage": { "regions": [{ "id": 0, "volume_mm3": removed, "max_depth_mm": dent.depth }] },
+                "volumes": { "prepared_mm3": removed * 1.8, "deposit_mm3": removed * 2.1 },
             });
             vec![art(
                 "report",
@@ -355,11 +357,12 @@ fn make(step: Step, ctx: &StepContext, points: usize) -> Result<Vec<NewArtifact>
                 let d = dent.depth_at(p);
                 if d > 0.0 {
                     let q = apply(&m, &Point3::new(p.x, p.y, p.z - d));
-                    let _ = writeln!(body, "{:.4} {:.4} {:.4} 0 {:.4}", q.x, q.y, q.z, -d);
+                    let um = (d * 1000.0).round() as i32;
+                    let _ = writeln!(body, "{:.4} {:.4} {:.4} 0 {um}", q.x, q.y, q.z);
                     n += 1;
                 }
             }
-            let ply = format!("ply\nformat ascii 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nproperty int region\nproperty float distance_mm\nend_header\n{body}");
+            let ply = format!("ply\nformat ascii 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nproperty int region\nproperty int depth_um\nend_header\n{body}");
             vec![art("damage", "damage.ply", ply.into_bytes())]
         }
         Step::Prepare => {
@@ -392,12 +395,30 @@ fn make(step: Step, ctx: &StepContext, points: usize) -> Result<Vec<NewArtifact>
             } else {
                 "deviation_printed"
             };
-            let v = serde_json::json!({ "mean_mm": 0.031, "p95_mm": 0.082, "max_mm": 0.14, "pass": true, "tolerance_mm": 0.2 });
-            vec![art(
-                kind,
-                &format!("{kind}.json"),
-                serde_json::to_vec_pretty(&v).unwrap_or_default(),
-            )]
+            // As the cell executor's re-scan: a JSON summary and a cloud
+            // with `deviation_um` per point.
+            let v = serde_json::json!({ "against": "fixture", "mean_abs_mm": 0.031, "p95_abs_mm": 0.082, "max_abs_mm": 0.14, "p95_tolerance_mm": 0.2, "pass": true });
+            let sample = mend_geometry::cloud::sampling::sample_uniform(&nominal, points / 5, 13);
+            let mut body = String::new();
+            for p in &sample.points {
+                let q = apply(&m, p);
+                let um = (noise.next() * 80.0).round() as i32;
+                let _ = writeln!(body, "{:.4} {:.4} {:.4} {um}", q.x, q.y, q.z);
+            }
+            let n = sample.points.len();
+            let ply = format!("ply\nformat ascii 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nproperty int deviation_um\nend_header\n{body}");
+            vec![
+                art(
+                    kind,
+                    &format!("{kind}.json"),
+                    serde_json::to_vec_pretty(&v).unwrap_or_default(),
+                ),
+                art(
+                    &format!("{kind}_cloud"),
+                    &format!("{kind}.ply"),
+                    ply.into_bytes(),
+                ),
+            ]
         }
     })
 }

@@ -59,7 +59,8 @@ const RAPID_MM_PER_MIN: f64 = 5000.0;
 pub struct DisplayQuery {
     /// Most points sent for a cloud (1 to 2 000 000, default 150 000).
     pub max_points: Option<usize>,
-    /// Per-vertex PLY property sent as `scalar` (default `distance_mm`).
+    /// Per-vertex PLY property sent as `scalar` (default: the first of
+    /// `distance_mm`, `depth_um`, `deviation_um`, `deviation_mm` the file has).
     pub scalar: Option<String>,
 }
 
@@ -67,15 +68,33 @@ pub struct DisplayQuery {
 #[derive(Debug, Clone)]
 pub struct DisplayOptions {
     pub max_points: usize,
-    pub scalar: String,
+    /// `None`: the first of [`SCALARS`] the cloud has.
+    pub scalar: Option<String>,
 }
+
+/// Per-point values the pipeline writes, in the order a cloud's heat map
+/// prefers them: damage distance, damage depth (extract step, µm), re-scan
+/// deviation (verification, µm).
+pub const SCALARS: [&str; 4] = ["distance_mm", "depth_um", "deviation_um", "deviation_mm"];
 
 impl Default for DisplayOptions {
     fn default() -> Self {
         DisplayOptions {
             max_points: DEFAULT_MAX_POINTS,
-            scalar: "distance_mm".into(),
+            scalar: None,
         }
+    }
+}
+
+/// Divisor to millimetres for a property named `…_mm` or `…_um`
+/// (a division keeps 1500 µm exactly 1.5 mm).
+fn to_mm(name: &str) -> Option<f32> {
+    if name.ends_with("_mm") {
+        Some(1.0)
+    } else if name.ends_with("_um") {
+        Some(1000.0)
+    } else {
+        None
     }
 }
 
@@ -108,8 +127,10 @@ pub struct BufferInfo {
 /// Range of the scalar buffer.
 #[derive(Debug, Serialize, Deserialize, PartialEq)]
 pub struct ScalarInfo {
+    /// The PLY property.
     pub name: String,
-    /// `mm` when the property name ends in `_mm`.
+    /// `mm` when the property name ends in `_mm` or `_um` (µm values are
+    /// sent converted to mm).
     pub unit: Option<String>,
     pub min: f32,
     pub max: f32,
@@ -264,12 +285,25 @@ pub fn encode(
                 let p = ply.cloud.points[index(i)];
                 xyz.extend_from_slice(&[p.x as f32, p.y as f32, p.z as f32]);
             }
-            let scalar = vertex_scalar(bytes, &ply.header, &options.scalar).map_err(&unreadable)?;
+            let names: Vec<&str> = match &options.scalar {
+                Some(name) => vec![name.as_str()],
+                None => SCALARS.to_vec(),
+            };
+            let mut scalar = None;
+            for name in names {
+                if let Some(values) =
+                    vertex_scalar(bytes, &ply.header, name).map_err(&unreadable)?
+                {
+                    scalar = Some((name.to_owned(), values));
+                    break;
+                }
+            }
             let mut w = Writer::new("points", name, n);
             w.header.decimated = keep < n;
             w.positions(&xyz);
-            if let Some(all) = scalar {
-                let values: Vec<f32> = (0..keep).map(|i| all[index(i)]).collect();
+            if let Some((scalar_name, all)) = scalar {
+                let divisor = to_mm(&scalar_name).unwrap_or(1.0);
+                let values: Vec<f32> = (0..keep).map(|i| all[index(i)] / divisor).collect();
                 let (min, max) = values
                     .iter()
                     .filter(|v| v.is_finite())
@@ -278,8 +312,8 @@ pub fn encode(
                     });
                 let (min, max) = if min <= max { (min, max) } else { (0.0, 0.0) };
                 w.header.scalar = Some(ScalarInfo {
-                    name: options.scalar.clone(),
-                    unit: options.scalar.ends_with("_mm").then(|| "mm".to_owned()),
+                    unit: to_mm(&scalar_name).map(|_| "mm".to_owned()),
+                    name: scalar_name,
                     min,
                     max,
                 });
@@ -482,16 +516,13 @@ pub async fn display_artifact(
             "max_points must be 1 to {MAX_MAX_POINTS}, not {max_points}"
         )));
     }
-    let scalar = q.scalar.unwrap_or_else(|| "distance_mm".into());
-    if scalar.is_empty()
-        || scalar.len() > 64
-        || !scalar
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b == b'_')
-    {
-        return Err(ApiError::invalid(
-            "scalar must be a PLY property name: 1 to 64 letters, digits or '_'",
-        ));
+    let scalar = q.scalar;
+    if let Some(scalar) = scalar.as_deref().filter(|s| {
+        s.is_empty() || s.len() > 64 || !s.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_')
+    }) {
+        return Err(ApiError::invalid(format!(
+            "scalar `{scalar}` must be a PLY property name: 1 to 64 letters, digits or '_'"
+        )));
     }
     let record = state
         .runner
@@ -499,7 +530,11 @@ pub async fn display_artifact(
         .artifact(job_id, aid)
         .await?
         .ok_or_else(|| ApiError::not_found(format!("job {job_id} has no artifact {aid}")))?;
-    let etag = format!("\"{}-{max_points}-{scalar}\"", record.sha256);
+    let etag = format!(
+        "\"{}-{max_points}-{}\"",
+        record.sha256,
+        scalar.as_deref().unwrap_or("auto")
+    );
     let cache = [
         (
             header::CACHE_CONTROL,
@@ -605,6 +640,7 @@ mod tests {
                 max_points: 100,
                 ..Default::default()
             };
+            assert!(opts.scalar.is_none(), "distance_mm is found by default");
             let out = encode("damage.ply", &ply, 1e-5, &opts).unwrap();
             let (h, body) = decode(&out);
             assert_eq!(
@@ -629,6 +665,33 @@ mod tests {
             assert!((s.min + 1.0).abs() < 1e-6 && (s.max - 8.9).abs() < 1e-5);
             assert_eq!(h.bbox_max, [990.0, 2.0, 3.0]);
         }
+    }
+
+    #[test]
+    fn depth_in_micrometres_from_the_extract_step_is_sent_in_millimetres() {
+        // As the cell executor writes damage.ply: int region, int depth_um.
+        let ply = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nproperty int region\nproperty int depth_um\nend_header\n0 0 0 0 250\n1 0 0 0 1500\n2 0 0 1 40\n";
+        let out = encode("damage.ply", ply, 1e-5, &DisplayOptions::default()).unwrap();
+        let (h, body) = decode(&out);
+        let s = h.scalar.as_ref().unwrap();
+        assert_eq!(
+            (s.name.as_str(), s.unit.as_deref()),
+            ("depth_um", Some("mm"))
+        );
+        assert_eq!(f32s(body, buffer(&h, "scalar")), vec![0.25, 1.5, 0.04]);
+        assert!((s.max - 1.5).abs() < 1e-6 && (s.min - 0.04).abs() < 1e-6);
+        let region = DisplayOptions {
+            scalar: Some("region".into()),
+            ..Default::default()
+        };
+        let out = encode("damage.ply", ply, 1e-5, &region).unwrap();
+        let (h, body) = decode(&out);
+        assert_eq!(
+            h.scalar.as_ref().unwrap().unit,
+            None,
+            "a region id has no unit"
+        );
+        assert_eq!(f32s(body, buffer(&h, "scalar")), vec![0.0, 0.0, 1.0]);
     }
 
     #[test]
