@@ -17,7 +17,9 @@ pub mod math;
 pub mod mesh;
 pub mod pipeline;
 pub mod registration;
+pub mod strategy;
 pub mod synth;
+pub mod toolpath;
 
 pub use cloud::PointCloud;
 pub use mesh::TriMesh;

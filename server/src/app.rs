@@ -61,14 +61,29 @@ impl Application {
         settings: Settings,
         executor: Arc<dyn StepExecutor>,
     ) -> Result<Application, ServeError> {
+        let (events, _) = broadcast::channel(EVENT_CAPACITY);
+        Application::build_with_cell(settings, executor, events, None).await
+    }
+
+    /// [`Application::build`] for a daemon that owns a cell: `events` is the
+    /// channel the cell already announces on; the cell's status goes out on
+    /// it at `cell.status_hz`, and the cell is reachable from the API (status,
+    /// reset).
+    pub async fn build_with_cell(
+        settings: Settings,
+        executor: Arc<dyn StepExecutor>,
+        events: broadcast::Sender<crate::events::CellEvent>,
+        cell: Option<Arc<crate::hardware::runtime::CellRuntime>>,
+    ) -> Result<Application, ServeError> {
         let data_dir = settings.server.data_dir.clone();
         std::fs::create_dir_all(&data_dir).map_err(|source| ServeError::DataDir {
             path: data_dir.clone(),
             source,
         })?;
-        let store = Store::open(&settings.database.url, &data_dir).await?;
+        let store = Store::open(&settings.database.url, &data_dir)
+            .await?
+            .with_cell(&settings.fleet.cell_id);
         let artifacts = ArtifactStore::open(&data_dir)?;
-        let (events, _) = broadcast::channel(EVENT_CAPACITY);
         let runner = Runner::new(store, artifacts, executor, events.clone());
         let recovered = runner.recover().await?;
         if recovered > 0 {
@@ -88,6 +103,13 @@ impl Application {
         let max_upload_bytes =
             usize::try_from(settings.server.max_upload_mb.saturating_mul(1 << 20))
                 .unwrap_or(usize::MAX);
+        let plant = crate::plant::Plant::start(
+            &settings,
+            runner.store().clone(),
+            &events,
+            stopping.clone(),
+        );
+        let events_for_status = events.clone();
         let state = AppState {
             runner,
             events,
@@ -95,7 +117,16 @@ impl Application {
             weld_tolerance_mm: settings.io.stl_weld_tolerance_mm,
             max_upload_bytes,
             cors_origins: Arc::new(settings.server.cors_origins.clone()),
+            plant,
+            cell: cell.clone(),
         };
+        if let Some(cell) = &cell {
+            tokio::spawn(crate::hardware::publish::publish_status(
+                cell.snapshot(),
+                events_for_status,
+                settings.cell.status_hz,
+            ));
+        }
         Ok(Application {
             listener,
             addr,
@@ -140,12 +171,16 @@ impl Application {
         } = self;
         let runner = state.runner.clone();
         let router = http::router(state);
-        let result = axum::serve(listener, router)
-            .with_graceful_shutdown(async move {
-                shutdown.await;
-                let _ = stop.send(true);
-            })
-            .await;
+        // The peer address decides who reads /metrics and /mtconnect without a token.
+        let result = axum::serve(
+            listener,
+            router.into_make_service_with_connect_info::<SocketAddr>(),
+        )
+        .with_graceful_shutdown(async move {
+            shutdown.await;
+            let _ = stop.send(true);
+        })
+        .await;
         runner.shutdown().await;
         runner.store().close().await;
         result.map_err(ServeError::Serve)
@@ -153,7 +188,25 @@ impl Application {
 }
 
 /// Completes on Ctrl-C or SIGTERM.
-pub async fn shutdown_signal() {
+///
+/// SIGTERM is registered when this is called, not when the future is first
+/// polled: a SIGTERM that arrives right after start-up (systemd stopping a
+/// daemon that has just printed its port) must still stop it gracefully,
+/// not kill it with the hardware running. Call it inside the runtime.
+pub fn shutdown_signal() -> impl Future<Output = ()> + Send + 'static {
+    #[cfg(unix)]
+    let term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate());
+    #[cfg(not(unix))]
+    let term = ();
+    shutdown_signal_registered(term)
+}
+
+#[cfg(unix)]
+type TermSignal = std::io::Result<tokio::signal::unix::Signal>;
+#[cfg(not(unix))]
+type TermSignal = ();
+
+async fn shutdown_signal_registered(#[allow(unused_variables)] term: TermSignal) {
     let ctrl_c = async {
         if let Err(e) = tokio::signal::ctrl_c().await {
             tracing::error!("cannot listen for Ctrl-C: {e}");
@@ -162,7 +215,7 @@ pub async fn shutdown_signal() {
     };
     #[cfg(unix)]
     let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+        match term {
             Ok(mut s) => {
                 s.recv().await;
             }

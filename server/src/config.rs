@@ -25,6 +25,22 @@ pub struct Settings {
     pub damage: crate::scan_settings::DamageSettings,
     /// How the daemon runs a job on the cell: scan views, re-scan tolerances.
     pub job: crate::executor::JobSettings,
+    /// The PTA torch bridge, the scanner shim and the cell's interlocks (issue #7).
+    pub torch: crate::hardware::torch::TorchSettings,
+    pub scanner: crate::hardware::scanner::ScannerSettings,
+    pub cell: crate::hardware::cell::CellSettings,
+    /// The simulated world behind `kind = "sim"` devices.
+    pub sim: crate::hardware::runtime::SimSettings,
+    /// Motion controller and machine limits (see `hardware/motion/settings.rs`).
+    pub motion: crate::hardware::motion::settings::MotionSettings,
+    pub mtconnect: crate::plant_settings::MtconnectSettings,
+    pub webhooks: crate::plant_settings::WebhookSettings,
+    pub metrics: crate::plant_settings::MetricsSettings,
+    pub fleet: crate::plant_settings::FleetSettings,
+    pub strategy: crate::strategy_settings::StrategySettings,
+    /// Toolpaths and the digital twin (see `toolpath_settings.rs`).
+    pub toolpath: crate::toolpath_settings::ToolpathSettings,
+    pub post: crate::toolpath_settings::PostSettings,
 }
 
 impl Settings {
@@ -187,6 +203,15 @@ impl Settings {
                 expected: "0 to 0.1 mm (larger merges real features of a part)",
             });
         }
+        if let Err((key, value, expected)) = crate::hardware::cell::check_settings(self) {
+            return Err(ConfigError::OutOfRange {
+                path: path.to_owned(),
+                key,
+                value,
+                expected,
+            });
+        }
+        crate::plant_settings::validate(&self.mtconnect, &self.webhooks, &self.fleet, path)?;
         Ok(())
     }
 }

@@ -13,8 +13,13 @@ pub mod executor;
 pub mod hardware;
 pub mod http;
 pub mod jobs;
+pub mod plant;
+pub mod plant_settings;
 pub mod scan_plan;
 pub mod scan_settings;
 pub mod store;
+pub mod webhooks;
+pub mod strategy_settings;
+pub mod toolpath_settings;
 
 pub use config::Settings;

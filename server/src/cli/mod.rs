@@ -1,11 +1,13 @@
 //! The `mendcell` command line.
 
+pub mod bench;
 pub mod demo;
 pub mod gcode;
 pub mod inspect;
 pub mod repair;
 pub mod serve;
 pub mod synth;
+pub mod toolpath;
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -127,6 +129,17 @@ pub enum Command {
     /// simulated views/view_NN.ply (scanner frame), plan.json and truth.json
     /// (the part's pose, the damage and its missing volume).
     Synth(synth::SynthArgs),
+    /// Benchmarks: `bench stream --lines N --controller kflop|grbl`.
+    Bench {
+        #[command(subcommand)]
+        command: bench::BenchCommand,
+    },
+    /// Plan, post and verify the milling and deposition programs for
+    /// prepared/deposit volumes (issue 5): writes mill.nc, deposit.nc,
+    /// verify.json, verify_mill.ply and toolpath_report.json (the
+    /// report.json fragment). Exit status 1 when an input is bad
+    /// or the digital twin refuses the programs.
+    Toolpath(toolpath::ToolpathArgs),
     /// Start the simulated cell (motion controller, PTA bridge, scanner) as
     /// one process the daemon can connect to. (Not in this build yet: issue #7.)
     Sim,
@@ -256,7 +269,9 @@ pub fn main() -> ExitCode {
             repair::run_merge(&plan, &path, refine, &settings, &mut out),
         ),
         Command::Sim => not_built("sim", 7),
+        Command::Bench { command } => report("bench", bench::run(&command, &settings, &mut out)),
         Command::Synth(args) => report("synth", synth::run(&args, &mut out)),
+        Command::Toolpath(args) => report("toolpath", toolpath::run(&args, &settings, &mut out)),
         Command::Gcode { command } => gcode::run(&command, &mut out),
     }
 }

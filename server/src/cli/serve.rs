@@ -9,7 +9,8 @@ use anyhow::Context;
 use crate::app::{shutdown_signal, Application};
 use crate::auth::{hash_password, new_secret, Role};
 use crate::config::Settings;
-use crate::jobs::runner::NotBuiltExecutor;
+use crate::executor::CellExecutor;
+use crate::hardware::runtime::CellRuntime;
 use crate::store::Store;
 
 fn apply_overrides(settings: &mut Settings, bind: Option<String>, data_dir: Option<PathBuf>) {
@@ -28,6 +29,41 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
         .context("cannot start the async runtime")
 }
 
+/// Logs to stderr: for people on a terminal, one JSON object per line
+/// otherwise (journald, a log shipper), with the span fields, so a plant's
+/// log pipeline can index job ids and devices without parsing prose.
+fn init_logging() {
+    use std::io::IsTerminal;
+    let builder = tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_target(false);
+    let _ = if std::io::stderr().is_terminal() {
+        builder.try_init()
+    } else {
+        builder
+            .json()
+            .flatten_event(true)
+            .with_current_span(true)
+            .try_init()
+    };
+}
+
+/// The daemon with its cell: devices from config.toml (simulated by
+/// default), latched until an operator resets the cell.
+pub async fn start_daemon(settings: Settings) -> anyhow::Result<Application> {
+    let (events, _) = tokio::sync::broadcast::channel(crate::app::EVENT_CAPACITY);
+    let run_dir = settings.server.data_dir.join("run");
+    let cell = Arc::new(
+        CellRuntime::start(&settings, events.clone(), &run_dir)
+            .await
+            .context("cannot start the cell's devices; check [motion], [torch], [scanner] in config.toml")?,
+    );
+    let executor = Arc::new(CellExecutor::new(Arc::new(settings.clone()), cell.clone()));
+    Application::build_with_cell(settings, executor, events, Some(cell))
+        .await
+        .context("cannot start the daemon")
+}
+
 /// Runs the daemon until Ctrl-C or SIGTERM.
 pub fn serve(
     mut settings: Settings,
@@ -36,18 +72,15 @@ pub fn serve(
     out: &mut dyn Write,
 ) -> anyhow::Result<()> {
     apply_overrides(&mut settings, bind, data_dir);
-    let _ = tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .try_init();
+    init_logging();
     runtime()?.block_on(async {
-        let app = Application::build(settings, Arc::new(NotBuiltExecutor))
-            .await
-            .context("cannot start the daemon")?;
+        let app = start_daemon(settings).await?;
+        // Before the line below: a SIGTERM right after it stops gracefully.
+        let shutdown = shutdown_signal();
         // Tests and scripts read this line to find the port.
         writeln!(out, "mendcell listening on http://{}", app.addr())?;
         out.flush()?;
-        app.run_until_stopped(shutdown_signal())
+        app.run_until_stopped(shutdown)
             .await
             .context("the daemon stopped with an error")
     })

@@ -8,14 +8,20 @@ mod auth;
 mod display;
 mod error;
 mod events;
+mod fleet;
+mod idempotency;
 mod jobs;
+pub mod metrics;
+pub mod mtconnect;
 pub mod openapi;
+mod report;
+mod webhooks;
 pub mod web;
 
 use std::sync::Arc;
 
 use axum::extract::DefaultBodyLimit;
-use axum::routing::{get, post, MethodRouter};
+use axum::routing::{delete, get, post, MethodRouter};
 use axum::{Json, Router};
 use tokio::sync::{broadcast, watch};
 
@@ -36,6 +42,11 @@ pub struct AppState {
     pub weld_tolerance_mm: f64,
     pub max_upload_bytes: usize,
     pub cors_origins: Arc<Vec<String>>,
+    /// MTConnect agent, metrics, webhooks (issue #9).
+    pub plant: crate::plant::Plant,
+    /// The cell's devices, when the daemon runs one (`mendcell serve` does;
+    /// API tests with a scripted executor do not).
+    pub cell: Option<Arc<crate::hardware::runtime::CellRuntime>>,
 }
 
 /// Every route: method, path, handler. The router is built from this table
@@ -56,6 +67,7 @@ fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
         ),
         ("GET", "/api/v1/cell/status", get(jobs::cell_status)),
         ("POST", "/api/v1/cell/estop", post(jobs::estop)),
+        ("POST", "/api/v1/cell/reset", post(jobs::cell_reset)),
         ("GET", "/api/v1/events", get(events::events)),
         ("GET", "/api/v1/admin/tokens", get(admin::list_tokens)),
         ("POST", "/api/v1/admin/tokens", post(admin::create_token)),
@@ -66,6 +78,41 @@ fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
         ),
         ("GET", "/api/v1/admin/users", get(admin::list_users)),
         ("POST", "/api/v1/admin/users", post(admin::create_user)),
+        ("GET", "/api/v1/jobs/{id}/report", get(report::job_report)),
+        ("GET", "/api/v1/webhooks", get(webhooks::list_webhooks)),
+        ("POST", "/api/v1/webhooks", post(webhooks::create_webhook)),
+        (
+            "DELETE",
+            "/api/v1/webhooks/{id}",
+            delete(webhooks::delete_webhook),
+        ),
+        (
+            "GET",
+            "/api/v1/webhooks/{id}/deliveries",
+            get(webhooks::list_deliveries),
+        ),
+        ("GET", "/api/v1/fleet/jobs", get(fleet::fleet_jobs)),
+        ("GET", "/metrics", get(metrics::metrics)),
+        ("GET", "/mtconnect", get(mtconnect::root)),
+        ("GET", "/mtconnect/probe", get(mtconnect::probe)),
+        ("GET", "/mtconnect/current", get(mtconnect::current)),
+        ("GET", "/mtconnect/sample", get(mtconnect::sample)),
+        ("GET", "/mtconnect/assets", get(mtconnect::assets)),
+        (
+            "GET",
+            "/mtconnect/{device}/probe",
+            get(mtconnect::device_probe),
+        ),
+        (
+            "GET",
+            "/mtconnect/{device}/current",
+            get(mtconnect::device_current),
+        ),
+        (
+            "GET",
+            "/mtconnect/{device}/sample",
+            get(mtconnect::device_sample),
+        ),
         ("GET", "/", get(web::index)),
         ("GET", "/assets/{*path}", get(web::asset)),
         (

@@ -3,7 +3,9 @@
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use super::{admin, auth, display, events, jobs, web};
+use super::{
+    admin, auth, display, events, fleet, jobs, metrics, mtconnect, report, web, webhooks,
+};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -19,12 +21,28 @@ use super::{admin, auth, display, events, jobs, web};
         jobs::download_artifact,
         jobs::cell_status,
         jobs::estop,
+        jobs::cell_reset,
         events::events,
         admin::list_tokens,
         admin::create_token,
         admin::delete_token,
         admin::list_users,
         admin::create_user,
+        report::job_report,
+        webhooks::create_webhook,
+        webhooks::list_webhooks,
+        webhooks::delete_webhook,
+        webhooks::list_deliveries,
+        fleet::fleet_jobs,
+        metrics::metrics,
+        mtconnect::root,
+        mtconnect::probe,
+        mtconnect::current,
+        mtconnect::sample,
+        mtconnect::assets,
+        mtconnect::device_probe,
+        mtconnect::device_current,
+        mtconnect::device_sample,
         web::index,
         web::asset,
         display::display_artifact,
