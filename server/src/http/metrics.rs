@@ -223,6 +223,8 @@ impl Metrics {
                 }
             }
             CellEvent::CellStatus { snapshot } => m.snapshot = Some(snapshot.clone()),
+            // The position alone is in the snapshot too.
+            CellEvent::Position { .. } => {}
             CellEvent::Fault { device, .. } => *m.faults.entry(device.clone()).or_default() += 1,
             CellEvent::EStop { .. } => m.estops += 1,
             CellEvent::JobCreated { .. } => {}
