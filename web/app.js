@@ -181,6 +181,17 @@ $('#estop').addEventListener('click', async () => {
   } catch (e) { showError('E-stop', e); }
 });
 
+// After an e-stop, a fault or a restart the cell stays stopped until an
+// operator resets it (POST /api/v1/cell/reset).
+async function resetCell() {
+  try {
+    const s = await api('POST', '/api/v1/cell/reset', { why: 'reset from the dashboard' });
+    if (s?.snapshot) takeSnapshot({ ...s.snapshot, time_ms: Math.max(s.snapshot.time_ms ?? 0, live.snapshot?.time_ms ?? 0) });
+    notice('The cell is reset: the e-stop is clear.');
+    if (current?.refresh) current.refresh();
+  } catch (e) { showError('Resetting the cell', e); }
+}
+
 async function refreshCell() {
   try {
     const s = await api('GET', '/api/v1/cell/status');
@@ -245,7 +256,9 @@ function cellPanels(s) {
     h('section', { class: 'panel', 'data-testid': 'devices' }, h('h2', { text: 'Devices' }),
       h('dl', { class: 'kv' }, ...dev('Motion (KFLOP)', m.connected), ...dev('PTA torch bridge', t.connected),
         ...dev('Scanner', sc.connected), h('dt', { text: 'Cell' }), h('dd', { text: s.kind || '—' }),
-        h('dt', { text: 'E-stop' }), h('dd', {}, yesno(s.estop, 'LATCHED', 'clear', 'bad')),
+        h('dt', { text: 'E-stop' }), h('dd', {}, yesno(s.estop, 'LATCHED', 'clear', 'bad'),
+          s.estop ? h('button', { type: 'button', class: 'primary', 'data-testid': 'reset', disabled: !session.canOperate(),
+            style: 'margin-left:10px', onclick: () => resetCell(), text: 'Reset e-stop' }) : null),
         h('dt', { text: 'Clearance unit' }), h('dd', { text: s.clearance_unit ?? '—' }),
         h('dt', { text: 'Deposition armed' }), h('dd', {}, yesno(s.deposition_armed, 'armed', 'no')))),
     h('section', { class: 'panel', 'data-testid': 'motion' }, h('h2', { text: 'Motion' }),

@@ -206,7 +206,14 @@ try {
     await login(page, base, 'op');
     await shot(page, '01-cell.png');
     const arc = await page.textContent('[data-testid=arc]');
-    return `cell panel shows motion ${await page.textContent('[data-testid=motion-state]')}, arc ${arc}`;
+    let reset = '';
+    if (await page.isVisible('[data-testid=reset]')) {
+      // The cell comes up with its e-stop latched: an operator resets it.
+      await page.click('[data-testid=reset]');
+      await page.waitForFunction(async () => !(await window.mendcell.api('GET', '/api/v1/cell/status')).snapshot.estop, null, { timeout: 10000, polling: 300 });
+      reset = '; e-stop was latched at start-up and is reset from the cell page';
+    }
+    return `cell panel shows motion ${await page.textContent('[data-testid=motion-state]')}, arc ${arc}${reset}`;
   });
 
   await step('login page', async () => {
