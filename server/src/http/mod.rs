@@ -5,6 +5,7 @@
 
 mod admin;
 mod auth;
+mod display;
 mod error;
 mod events;
 mod fleet;
@@ -15,6 +16,7 @@ pub mod mtconnect;
 pub mod openapi;
 mod report;
 mod webhooks;
+pub mod web;
 
 use std::sync::Arc;
 
@@ -110,6 +112,13 @@ fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
             "GET",
             "/mtconnect/{device}/sample",
             get(mtconnect::device_sample),
+        ),
+        ("GET", "/", get(web::index)),
+        ("GET", "/assets/{*path}", get(web::asset)),
+        (
+            "GET",
+            "/api/v1/jobs/{id}/artifacts/{artifact_id}/display",
+            get(display::display_artifact),
         ),
     ]
 }

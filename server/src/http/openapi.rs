@@ -3,7 +3,9 @@
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use super::{admin, auth, events, fleet, jobs, metrics, mtconnect, report, webhooks};
+use super::{
+    admin, auth, display, events, fleet, jobs, metrics, mtconnect, report, web, webhooks,
+};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -41,6 +43,9 @@ use super::{admin, auth, events, fleet, jobs, metrics, mtconnect, report, webhoo
         mtconnect::device_probe,
         mtconnect::device_current,
         mtconnect::device_sample,
+        web::index,
+        web::asset,
+        display::display_artifact,
     ),
     components(schemas(crate::events::CellEvent, crate::auth::Role)),
     modifiers(&Security),
