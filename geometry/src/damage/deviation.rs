@@ -148,8 +148,45 @@ mod tests {
             &[Point3::from(Vector3::new(0.0, 0.0, 500.0))],
             &surface,
             &shift,
+            0.0,
             5.0
         )
         .is_none());
+    }
+
+    #[test]
+    fn smoothing_sees_through_point_noise_to_a_real_offset() {
+        use rand::{RngExt, SeedableRng};
+        let surface = NominalSurface::new(&cube()).expect("closed cube");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        // The top face 0.2 mm too low, scanned with ±0.5 mm uniform noise.
+        let mut points = Vec::new();
+        for i in 0..40 {
+            for j in 0..40 {
+                let noise: f64 = rng.random_range(-0.5..0.5);
+                points.push(Point3::new(
+                    1.0 + i as f64 * 0.2,
+                    1.0 + j as f64 * 0.2,
+                    10.0 - 0.2 + noise,
+                ));
+            }
+        }
+        let raw = deviation(&points, &surface, &Isometry3::identity(), 0.0, 5.0).unwrap();
+        let smooth = deviation(&points, &surface, &Isometry3::identity(), 1.0, 5.0).unwrap();
+        assert!(
+            raw.p95_abs_mm > 0.5,
+            "per point the noise dominates: {}",
+            raw.p95_abs_mm
+        );
+        assert!(
+            (smooth.mean_signed_mm + 0.2).abs() < 0.03,
+            "{}",
+            smooth.mean_signed_mm
+        );
+        assert!(
+            smooth.p95_abs_mm < 0.35 && smooth.p95_abs_mm < 0.7 * raw.p95_abs_mm,
+            "smoothed p95 {}",
+            smooth.p95_abs_mm
+        );
     }
 }

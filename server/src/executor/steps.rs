@@ -206,7 +206,7 @@ async fn take_views(
         views_deg.len() as f64 / (views_deg.len() as f64 + 1.0),
     );
     let merge_config = settings.merge.config();
-    let (m, table) = (calibration.machine_from_scanner, calibration.table.clone());
+    let (m, table) = (calibration.machine_from_scanner, calibration.table);
     let merged = spawn_blocking_in_span(move || merge_views(&views, &table, &m, &merge_config))
         .await
         .context("merge stopped")?;

@@ -227,7 +227,7 @@ impl Metrics {
             CellEvent::Position { .. } => {}
             CellEvent::Fault { device, .. } => *m.faults.entry(device.clone()).or_default() += 1,
             CellEvent::EStop { .. } => m.estops += 1,
-            CellEvent::JobCreated { .. } | CellEvent::Position { .. } => {}
+            CellEvent::JobCreated { .. } => {}
         });
     }
 

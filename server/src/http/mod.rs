@@ -15,8 +15,8 @@ pub mod metrics;
 pub mod mtconnect;
 pub mod openapi;
 mod report;
-mod webhooks;
 pub mod web;
+mod webhooks;
 
 use std::sync::Arc;
 

@@ -3,9 +3,7 @@
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use super::{
-    admin, auth, display, events, fleet, jobs, metrics, mtconnect, report, web, webhooks,
-};
+use super::{admin, auth, display, events, fleet, jobs, metrics, mtconnect, report, web, webhooks};
 
 #[derive(OpenApi)]
 #[openapi(
