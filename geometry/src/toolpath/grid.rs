@@ -683,7 +683,8 @@ mod tests {
         h.v[g.idx(10, 10)] = 1.0;
         let m = h.max_filter_disk(1.6);
         assert_eq!(m.at(13, 10), 1.0);
-        assert_eq!(m.at(12, 12), 0.0, "2.1 mm is outside the 1.6 mm disk");
+        assert_eq!(m.at(13, 12), 0.0, "1.80 mm is outside the 1.6 mm disk");
+        assert_eq!(m.at(12, 12), 1.0, "1.41 mm is inside");
         assert_eq!(m.at(11, 12), 1.0);
     }
 

@@ -1,7 +1,7 @@
 //! `mendcell toolpath`: plan, post and verify the milling and deposition
 //! programs offline from the strategy step's volumes (issue 5), with the same
 //! code the daemon and `mendcell repair` run. Writes mill.nc, deposit.nc,
-//! verify.json and verify_mill.ply.
+//! verify.json, verify_mill.ply and toolpath_report.json.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -175,13 +175,14 @@ pub fn run(args: &ToolpathArgs, settings: &Settings, out: &mut dyn Write) -> any
     }
     writeln!(
         out,
-        "wrote mill.nc, deposit.nc, verify.json, verify_mill.ply to {}",
+        "wrote mill.nc, deposit.nc, verify.json, verify_mill.ply, toolpath_report.json to {}",
         args.out.display()
     )?;
     Ok(())
 }
 
-/// mill.nc, deposit.nc, verify.json and verify_mill.ply (deviation per point
+/// mill.nc, deposit.nc, verify.json, toolpath_report.json ([`report_json`])
+/// and verify_mill.ply (deviation per point
 /// in µm as the int property `deviation_um`).
 pub fn write_outputs(dir: &Path, result: &ToolpathOutput) -> anyhow::Result<()> {
     let write = |name: &str, text: &str| -> anyhow::Result<()> {
@@ -193,6 +194,10 @@ pub fn write_outputs(dir: &Path, result: &ToolpathOutput) -> anyhow::Result<()> 
     write(
         "verify.json",
         &(serde_json::to_string_pretty(&result.verify)? + "\n"),
+    )?;
+    write(
+        "toolpath_report.json",
+        &(serde_json::to_string_pretty(&report_json(result))? + "\n"),
     )?;
     let deviation: Vec<i32> = result
         .verify_deviation_mm
