@@ -80,7 +80,9 @@ fn deliverable(event: &CellEvent) -> Option<(&'static str, Option<i64>)> {
         CellEvent::JobTransition { job_id, .. } => Some(("job_transition", Some(*job_id))),
         CellEvent::EStop { .. } => Some(("e_stop", None)),
         CellEvent::Fault { .. } => Some(("fault", None)),
-        CellEvent::StepProgress { .. } | CellEvent::CellStatus { .. } => None,
+        CellEvent::StepProgress { .. }
+        | CellEvent::CellStatus { .. }
+        | CellEvent::Position { .. } => None,
     }
 }
 

@@ -223,6 +223,8 @@ impl Metrics {
                 }
             }
             CellEvent::CellStatus { snapshot } => m.snapshot = Some(snapshot.clone()),
+            // Positions carry nothing the metrics count (the snapshot does).
+            CellEvent::Position { .. } => {}
             CellEvent::Fault { device, .. } => *m.faults.entry(device.clone()).or_default() += 1,
             CellEvent::EStop { .. } => m.estops += 1,
             CellEvent::JobCreated { .. } => {}
