@@ -268,3 +268,82 @@ fn bad_inputs_get_typed_errors() {
     .unwrap_err();
     assert!(e.to_string().contains("0 to 63"), "{e}");
 }
+
+/// The real case, as the daemon's prepare step makes it: the generated die
+/// with a cavity in its top face, scanned (six noisy views with outliers),
+/// merged, cleaned, aligned and extracted by the pipeline, cut by the
+/// strategy, then planned and proved with the cleaned scan as the stock.
+/// Before the fix the twin refused it: the scan's noise above the nominal
+/// left terraces at the cut's rim, and the strategy's floor disks, narrower
+/// in the mesh than the mill, left ~0.3–0.5 mm on the floors of its cones.
+#[test]
+fn a_scanned_die_cavity_from_the_pipeline_meets_every_bar() {
+    use mend_geometry::mesh::TriMesh;
+    use mend_geometry::pipeline::{scan_to_damage, RepairConfig};
+    use mend_geometry::registration::merge::{merge_views, MergeConfig, View};
+    use mend_geometry::strategy::{self, StrategyConfig};
+    use mend_geometry::synth::{
+        default_scan_plan, default_scene, simulate_views, standard_case, DamageCase, DamageKind,
+        PartKind, ScannerModel,
+    };
+    use mend_geometry::toolpath::ToolpathRegion;
+
+    let damaged = standard_case(PartKind::Die, DamageCase::One(DamageKind::Cavity)).expect("case");
+    let scene = default_scene(damaged);
+    let views: Vec<View> =
+        simulate_views(&scene, &ScannerModel::default(), &default_scan_plan(), 1)
+            .expect("simulate")
+            .into_iter()
+            .map(|s| View {
+                alpha_deg: s.alpha_deg,
+                beta_deg: s.beta_deg,
+                cloud_in_scanner: s.cloud_in_scanner,
+            })
+            .collect();
+    let merged = merge_views(
+        &views,
+        &scene.table,
+        &scene.machine_from_scanner,
+        &MergeConfig::default(),
+    );
+    let nominal = scene.part.nominal().clone();
+    let result = scan_to_damage(
+        &nominal,
+        &merged.cloud,
+        &RepairConfig::default(),
+        &mut |_| {},
+    )
+    .expect("pipeline");
+    let regions = strategy::regions_from_damage(&result.clean_scan, &result.damage);
+    assert!(!regions.is_empty(), "the pipeline found the cavity");
+    let m = result.alignment.machine_from_nominal;
+    let nominal_f0 = TriMesh {
+        vertices: nominal.vertices.iter().map(|p| m * p).collect(),
+        triangles: nominal.triangles.clone(),
+    };
+    let config = StrategyConfig {
+        table: scene.table,
+        ..StrategyConfig::default()
+    };
+    let plan = strategy::plan(&nominal_f0, &regions, &config).expect("plan");
+    let regions: Vec<ToolpathRegion> = plan
+        .regions
+        .iter()
+        .map(|r| ToolpathRegion {
+            id: r.id,
+            a_deg: r.a_deg,
+            b_deg: r.b_deg,
+            access_axis: r.access_axis,
+            deposit: r.deposit.clone(),
+        })
+        .collect();
+    let cfg = ToolpathConfig {
+        table: scene.table,
+        ..ToolpathConfig::default()
+    };
+    let out = plan_and_verify(&plan.prepared, &regions, &result.clean_scan, &cfg).expect("plan");
+    let v = &out.verify;
+    println!("scanned die cavity: {}", serde_json_like(&out));
+    assert!(v.failures().is_empty(), "{:?}", v.failures());
+    assert!(v.mill.removed_mm3 > 0.0, "the mill removes the cut");
+}

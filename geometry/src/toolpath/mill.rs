@@ -14,6 +14,7 @@ use rayon::prelude::*;
 use super::grid::{self, DropCutter, Grid};
 use super::{
     region_grid, stock_heights, Op, PosedRegion, RegionStats, ToolpathConfig, ToolpathError,
+    STOCK_GAP_MM,
 };
 use crate::math::Point3;
 
@@ -56,7 +57,7 @@ pub(crate) fn plan(
     let g = region_grid(r, radius + 1.0, cfg.grid_mm)?;
     let (prepared_top, _) = grid::zbuffer(&g, &r.prepared);
     let (deposit_top, _) = grid::zbuffer(&g, &r.deposit);
-    let stock = stock_heights(&g, &r.stock, &prepared_top);
+    let stock = stock_heights(&g, &r.stock, &prepared_top, &deposit_top, STOCK_GAP_MM);
     let footprint: Vec<bool> = deposit_top.v.iter().map(|z| z.is_finite()).collect();
 
     // Where the stock stands above the prepared part inside the footprint.
@@ -139,10 +140,9 @@ pub(crate) fn plan(
     let rows = |ops: &mut Vec<Op>,
                 clamp: &Clamp,
                 z: f64,
-                dist: &Grid,
+                field: &[f64],
                 row_step: usize,
                 stats: &mut RegionStats| {
-        let field = work_field(clamp, z, dist);
         // Rows from +y to -y, each cut towards +x: the uncut material is
         // on the cutter's right, climb milling with an M3 spindle.
         let mut j = g.ny as isize - 1;
@@ -170,7 +170,8 @@ pub(crate) fn plan(
             continue;
         }
         ops.push(Op::Comment(format!("rough level z={zr:.3}")));
-        rows(&mut ops, &rough, zr, &dist, row_step, stats);
+        let field = work_field(&rough, zr, &dist);
+        rows(&mut ops, &rough, zr, &field, row_step, stats);
     }
     // Finishing: the walls (counter-clockwise: wall on the right, climb)
     // at finish_step_down_mm levels, then the floor. A finer step than the
@@ -200,10 +201,31 @@ pub(crate) fn plan(
             }
         }
     }
-    let (dist, any) = material_distance(z_floor);
-    if any {
-        ops.push(Op::Comment(format!("finish floor z={z_floor:.3}")));
-        rows(&mut ops, &finish, z_floor, &dist, finish_row_step, stats);
+    // The floor: a raster at the exact drop-cutter height over every cell
+    // of the footprint with material above the prepared part, not only at
+    // the lowest floor. A cut made of many cones (a scanned cavity: one per
+    // damaged point, each at its own depth) has floors at every height; a
+    // z-level pass finishes a floor only where it lies on a level, and
+    // between levels the roughing's floor allowance plus part of a finish
+    // step stay behind (0.3–0.5 mm on a pipeline-made die cavity). The
+    // commanded heights never go below the drop-cutter height (`Pass::emit`
+    // takes the larger of z_floor and the clamp), so this cannot gouge.
+    let left: Vec<bool> = (0..g.v.len())
+        .map(|k| footprint[k] && stock.v[k] > prepared_top.v[k] + 1e-3)
+        .collect();
+    if left.iter().any(|&b| b) {
+        let dist = grid::distance_to_set(&g, &left);
+        let field: Vec<f64> = (0..g.v.len())
+            .map(|k| {
+                if finish.field.v[k].is_finite() {
+                    dist.v[k] - radius
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        ops.push(Op::Comment(format!("finish floors from z={z_floor:.3}")));
+        rows(&mut ops, &finish, z_floor, &field, finish_row_step, stats);
     }
     ops.push(Op::SafeZ);
     // The next region's table move runs with the spindle stopped.
@@ -227,12 +249,12 @@ impl Pass {
     /// (back and forth when short), back to the start, the cut, retract.
     /// Returns false (and emits nothing) for a path too short to ramp on.
     fn emit(&self, ops: &mut Vec<Op>, path: &[(f64, f64)], z: f64, clamp: &Clamp) -> bool {
-        let pts = densify(path, self.spacing);
+        let zc = |p: (f64, f64)| z.max(clamp.at(p.0, p.1));
+        let pts = refine(&densify(path, self.spacing), &zc);
         let length: f64 = pts.windows(2).map(|w| dist(w[0], w[1])).sum();
         if length < 0.05 {
             return false;
         }
-        let zc = |p: (f64, f64)| z.max(clamp.at(p.0, p.1));
         let cut: Vec<Point3> = pts.iter().map(|&p| Point3::new(p.0, p.1, zc(p))).collect();
         let start_z = (cut[0].z + self.entry_above).min(self.z_clear);
         ops.push(Op::Rapid(Point3::new(cut[0].x, cut[0].y, self.z_clear)));
@@ -324,6 +346,36 @@ fn densify(path: &[(f64, f64)], spacing: f64) -> Vec<(f64, f64)> {
                 w[0].1 + (w[1].1 - w[0].1) * t,
             ));
         }
+    }
+    out
+}
+
+/// Splits spans where the straight move between two samples would dip
+/// under the clamp at their middle by more than 2 µm: over a ridge (two
+/// cones of a scanned cavity meet) the drop-cutter height bends down, and a
+/// chord between samples 0.1 mm apart cuts a few hundredths into it.
+fn refine(pts: &[(f64, f64)], zc: &impl Fn((f64, f64)) -> f64) -> Vec<(f64, f64)> {
+    fn split(
+        a: (f64, f64),
+        b: (f64, f64),
+        za: f64,
+        zb: f64,
+        zc: &impl Fn((f64, f64)) -> f64,
+        depth: u32,
+        out: &mut Vec<(f64, f64)>,
+    ) {
+        let m = ((a.0 + b.0) / 2.0, (a.1 + b.1) / 2.0);
+        let zm = zc(m);
+        if depth < 10 && zm > (za + zb) / 2.0 + 0.002 {
+            split(a, m, za, zm, zc, depth + 1, out);
+            split(m, b, zm, zb, zc, depth + 1, out);
+        } else {
+            out.push(b);
+        }
+    }
+    let mut out = vec![pts[0]];
+    for w in pts.windows(2) {
+        split(w[0], w[1], zc(w[0]), zc(w[1]), zc, 0, &mut out);
     }
     out
 }

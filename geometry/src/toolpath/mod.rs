@@ -650,6 +650,11 @@ pub(crate) fn pose_region(
     })
 }
 
+/// Widest gap between scan points still read as one surface, mm: a few
+/// scanner spacings (a PhoXi at 500 mm samples every ~0.6 mm, and merged
+/// views interleave).
+pub(crate) const STOCK_GAP_MM: f64 = 1.0;
+
 /// A sample grid over the footprint grown by `margin`.
 pub(crate) fn region_grid(
     r: &PosedRegion,
@@ -666,13 +671,30 @@ pub(crate) fn region_grid(
     Ok(grid::Grid::new(x0, y0, cell, nx, ny, 0.0))
 }
 
-/// Top of the stock over each sample: highest scan point at the nearest
-/// sample, grown by one sample (a gap in the scan is assumed to be
-/// material: the safe guess for a cutter), never below the prepared part.
+/// Top of the stock over each sample, from the cleaned scan.
+///
+/// The scan is a noisy, partial sampling of the worn part (depth noise of
+/// a few tenths of a mm, reflection outliers of up to tens of mm, points a
+/// scanner spacing apart), not a solid. Taken at face value, its highest
+/// point per sample stands up to ~1 mm above the part everywhere and a
+/// surviving outlier tens of mm above it: the planner then mills noise
+/// (terraces above the bar at the cut's rim) and the twin finds the holder
+/// "hitting" specks of air. The part the cell repairs is the nominal less
+/// the damage (wear, cavities, fractures take material away; thesis §3.5),
+/// so the stock is bounded by the nominal: the scan's height, capped at the
+/// nominal's top (`prepared ∪ deposit`), never below the prepared part.
+/// Inside the deposit's footprint a gap of the scan wider than `gap_mm`
+/// is assumed to be material up to the nominal (the safe guess for a
+/// cutter: milling air costs time, leaving material costs the repair);
+/// elsewhere a gap is the prepared surface (= the nominal there).
+/// Samples where no nominal surface exists (off the part) hold no stock:
+/// what the scan shows there is noise or fixture the cleaning keeps out.
 pub(crate) fn stock_heights(
     g: &grid::Grid,
     stock: &[Point3],
     prepared_top: &grid::Grid,
+    deposit_top: &grid::Grid,
+    gap_mm: f64,
 ) -> grid::Grid {
     let mut raw = g.like(f64::NEG_INFINITY);
     for p in stock {
@@ -683,11 +705,24 @@ pub(crate) fn stock_heights(
             }
         }
     }
-    let mut s = raw.max_filter_disk(g.cell * 1.5);
-    for (v, p) in s.v.iter_mut().zip(&prepared_top.v) {
-        if *p > *v {
-            *v = *p;
+    // Highest scan point within a scanner spacing: the scan's surface with
+    // its gaps between points closed (the cap below bounds what this adds).
+    let seen = raw.max_filter_disk(gap_mm.max(g.cell * 1.5));
+    let mut s = g.like(f64::NEG_INFINITY);
+    for k in 0..s.v.len() {
+        let (p, d) = (prepared_top.v[k], deposit_top.v[k]);
+        let nominal = p.max(d);
+        if !nominal.is_finite() {
+            continue;
         }
+        let scanned = if seen.v[k].is_finite() {
+            seen.v[k]
+        } else if d.is_finite() {
+            nominal
+        } else {
+            f64::NEG_INFINITY
+        };
+        s.v[k] = scanned.min(nominal).max(p);
     }
     s
 }

@@ -12,7 +12,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::grid::{self, Grid};
-use super::{region_grid, stock_heights, PosedRegion, ToolpathConfig, ToolpathError};
+use super::{region_grid, stock_heights, PosedRegion, ToolpathConfig, ToolpathError, STOCK_GAP_MM};
 use crate::gcode::{self, CanonicalMove, Event, MoveKind, Program, SpindleState};
 use crate::math::Point3;
 use crate::PointCloud;
@@ -329,7 +329,7 @@ fn simulate_mill(
         let g = region_grid(region, r.max(holder_r) + 1.0, cfg.verify_grid_mm)?;
         let (prepared_top, _) = grid::zbuffer(&g, &region.prepared);
         let (deposit_top, _) = grid::zbuffer(&g, &region.deposit);
-        let h = stock_heights(&g, &region.stock, &prepared_top);
+        let h = stock_heights(&g, &region.stock, &prepared_top, &deposit_top, STOCK_GAP_MM);
         let stock_max = h.v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         sims.push(MillSim {
             region,
