@@ -274,8 +274,8 @@ fn bad_inputs_get_typed_errors() {
 /// merged, cleaned, aligned and extracted by the pipeline, cut by the
 /// strategy, then planned and proved with the cleaned scan as the stock.
 /// Before the fix the twin refused it: the scan's noise above the nominal
-/// left terraces at the cut's rim, and the strategy's floor disks, narrower
-/// in the mesh than the mill, left ~0.3–0.5 mm on the floors of its cones.
+/// counted as stock, and the floor pass finished only the lowest of the
+/// cut's many cone floors, leaving ~0.3–0.5 mm on the others.
 #[test]
 fn a_scanned_die_cavity_from_the_pipeline_meets_every_bar() {
     use mend_geometry::mesh::TriMesh;

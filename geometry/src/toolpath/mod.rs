@@ -705,9 +705,24 @@ pub(crate) fn stock_heights(
             }
         }
     }
-    // Highest scan point within a scanner spacing: the scan's surface with
-    // its gaps between points closed (the cap below bounds what this adds).
-    let seen = raw.max_filter_disk(gap_mm.max(g.cell * 1.5));
+    // The scan's surface with its gaps between points closed: a
+    // morphological closing (dilation, then erosion, by a disk of half the
+    // gap), which fills holes up to `gap_mm` across but, unlike the
+    // dilation alone, does not lift a slope by its rise over the radius.
+    let radius = (gap_mm / 2.0).max(g.cell * 1.5);
+    let dilated = raw.max_filter_disk(radius);
+    let mut negated = dilated.like(f64::NEG_INFINITY);
+    for (n, &d) in negated.v.iter_mut().zip(&dilated.v) {
+        // Unseen samples do not pull the erosion down.
+        *n = if d.is_finite() { -d } else { f64::NEG_INFINITY };
+    }
+    let eroded = negated.max_filter_disk(radius);
+    let mut seen = dilated.like(f64::NEG_INFINITY);
+    for k in 0..seen.v.len() {
+        if dilated.v[k].is_finite() {
+            seen.v[k] = -eroded.v[k];
+        }
+    }
     let mut s = g.like(f64::NEG_INFINITY);
     for k in 0..s.v.len() {
         let (p, d) = (prepared_top.v[k], deposit_top.v[k]);
