@@ -148,7 +148,7 @@ pub(crate) fn plan(
         let mut j = g.ny as isize - 1;
         while j >= 0 {
             let y = g.y0 + j as f64 * g.cell;
-            for (xa, xb) in grid::row_segments(&g, &field, j as usize) {
+            for (xa, xb) in grid::row_segments(&g, field, j as usize) {
                 let path = vec![(xa, y), (xb, y)];
                 if pass.emit(ops, &path, z, clamp) {
                     stats.mill_passes += 1;
