@@ -114,7 +114,7 @@ fn programs_follow_the_dialect_and_read_back() {
     for word in [
         "G21 G90",
         "G55",
-        "M110",
+        "M108",
         "T1 M6",
         "M3 S21000",
         "(region 1",
@@ -124,7 +124,7 @@ fn programs_follow_the_dialect_and_read_back() {
         assert!(mill.contains(word), "mill.nc lacks {word}");
     }
     let dep = &out.deposit_nc;
-    for word in ["G59", "M111", "G4 P20", "(region 1", "M30"] {
+    for word in ["G59", "M109", "G4 P20", "(region 1", "M30"] {
         assert!(dep.contains(word), "deposit.nc lacks {word}");
     }
     let gc = cfg.gcode_config();
