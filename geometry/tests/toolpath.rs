@@ -159,11 +159,12 @@ fn programs_follow_the_dialect_and_read_back() {
             _ => None,
         })
         .collect();
-    // Clearance unit down first, then per bead: gas set-point, pilot,
-    // current, powder, arc ... arc off, powder off, pilot off.
-    assert_eq!(codes[0], 111, "{codes:?}");
+    // Clearance unit down first, then per bead: gas set-point, gas on
+    // (pre-flow dwell), pilot, current, arc ... arc off, (post-flow) gas
+    // off, pilot off — the order the cell's interlocks accept.
+    assert_eq!(codes[0], 109, "{codes:?}");
     for bead in codes[1..].chunks(8) {
-        assert_eq!(bead, &[103, 104, 102, 106, 100, 101, 107, 105], "{codes:?}");
+        assert_eq!(bead, &[103, 106, 104, 102, 100, 101, 107, 105], "{codes:?}");
     }
     // The arc is off on every rapid.
     let mut arc = false;

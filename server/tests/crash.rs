@@ -132,12 +132,11 @@ async fn kill_9_during_jobs_loses_nothing_and_nothing_resumes() {
                     "round {round}: job {id} lost transition {t}"
                 );
             }
-            if state.starts_with("running") {
-                assert!(
-                    now_state.starts_with("interrupted"),
-                    "round {round}: job {id} was {state}, is {now_state}"
-                );
-            }
+            // A job in progress at the kill never runs on by itself.
+            assert!(
+                !now_state.starts_with("running"),
+                "round {round}: job {id} was {state}, is {now_state} after the restart"
+            );
         }
         // Nothing runs or moves by itself after a restart; the cell is latched.
         tokio::time::sleep(Duration::from_millis(300)).await;

@@ -127,11 +127,10 @@ async fn scan_align_extract_run_on_the_cell_and_store_their_artifacts() {
         .post(&format!("/api/v1/jobs/{id}/start"), &app.operator)
         .await;
     assert_eq!(status, 200, "{body}");
-    // Until the strategy step exists `prepare` fails; everything before it
-    // must have run and stored its artifacts by then.
-    let job = wait_for_state(&app, id, "failed", 300).await;
-    let failed_step = job["job"]["state"].as_str().unwrap();
-    assert_eq!(failed_step, "failed:prepare", "{job:#}");
+    // The job stops at the operator gate before milling, with everything
+    // before it stored.
+    let job = wait_for_state(&app, id, "awaiting_approval", 400).await;
+    assert_eq!(job["job"]["state"], "awaiting_approval:machine", "{job:#}");
     let artifacts = job["artifacts"].as_array().unwrap();
     let count = |kind: &str| artifacts.iter().filter(|a| a["kind"] == kind).count();
     assert_eq!(
