@@ -21,11 +21,21 @@ pub fn fast_cell_settings(data_dir: &std::path::Path) -> Settings {
     s.motion.time_scale = 400.0;
     // A loaded 2-core CI box can stall a status reply past 250 ms.
     s.motion.link_timeout_ms = 3000;
+    // The simulated bridge shares this loaded box's two cores with the
+    // daemon (and with every other test): its watchdog and the driver's
+    // ack timeout get slack the firmware on its own clock does not need.
+    s.torch.sim_watchdog_ms = 3000;
+    s.torch.ack_timeout_ms = 2000;
     s.torch.pre_flow_s = 0.05;
     s.torch.post_flow_s = 0.05;
     s.toolpath.deposit.interlayer_dwell_s = 0.5;
-    s.scanner.sim_columns = 480;
-    s.scanner.sim_rows = 360;
+    // Frames at half the PhoXi's resolution in each direction would take
+    // minutes per step in a debug build; at 960 × 720 the part is sampled
+    // every ~0.6 mm and a cavity of 5 mm radius holds ~100 scan points
+    // (a region needs 25).
+    s.scanner.sim_columns = 960;
+    s.scanner.sim_rows = 720;
+    s.sim.damage_size_mm = 5.0;
     s
 }
 
@@ -166,7 +176,6 @@ async fn started_job(
 /// aligns and extracts the damage; then an e-stop stops the cell with the
 /// arc off and aborts the job.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "passes alone; failed once in the full suite at the first scan (under load), under investigation"]
 async fn the_simulated_cell_scans_the_part_and_an_estop_stops_it() {
     let dir = tempfile::tempdir().unwrap();
     let (c, id, stop, server) = started_job(dir.path()).await;
@@ -205,6 +214,51 @@ async fn the_simulated_cell_scans_the_part_and_an_estop_stops_it() {
         plan["calibration_version"], "sim-default",
         "every scan records its calibration"
     );
+    // Each view is filed under the angles the table stood at when the
+    // frame was taken (the simulated shim writes them into the frame):
+    // a view rendered at the previous view's angles merges 60° off.
+    let mut views: Vec<&Value> = artifacts
+        .iter()
+        .filter(|a| a["kind"] == "raw_view")
+        .collect();
+    views.sort_by_key(|a| a["id"].as_i64());
+    for (view, planned) in views.iter().zip(plan["views"].as_array().unwrap()) {
+        let bytes = c
+            .http
+            .get(format!(
+                "{}/api/v1/jobs/{id}/artifacts/{}",
+                c.base, view["id"]
+            ))
+            .bearer_auth(&c.token)
+            .send()
+            .await
+            .unwrap()
+            .bytes()
+            .await
+            .unwrap();
+        let header = String::from_utf8_lossy(&bytes[..bytes.len().min(300)]).into_owned();
+        let rendered = header
+            .lines()
+            .find(|l| l.starts_with("comment simulated frame"))
+            .unwrap_or_else(|| panic!("no frame comment in {header}"));
+        let angle = |key: &str| -> f64 {
+            rendered
+                .split_whitespace()
+                .find_map(|w| w.strip_prefix(key))
+                .and_then(|v| v.parse().ok())
+                .unwrap_or_else(|| panic!("no {key} in {rendered:?}"))
+        };
+        let (a, b) = (angle("a="), angle("b="));
+        let (pa, pb) = (
+            planned["alpha_deg"].as_f64().unwrap(),
+            planned["beta_deg"].as_f64().unwrap(),
+        );
+        assert!(
+            (a - pa).abs() < 0.01 && (b - pb).abs() < 0.01,
+            "view {} rendered at a={a} b={b}, filed at a={pa} b={pb}",
+            planned["file"]
+        );
+    }
     let report = c.artifact_json(&job, "report").await;
     assert_eq!(
         report["damage"]["regions"].as_array().unwrap().len(),
@@ -231,16 +285,18 @@ async fn the_simulated_cell_scans_the_part_and_an_estop_stops_it() {
     server.await.unwrap().unwrap();
 }
 
-/// The whole repair on the simulated cell. Ignored: the digital twin
-/// refuses the programs the planner makes for the simulator's worn part
-/// (gouge and holder collisions reported on this case, leftover just over
-/// the step-down on others), so the job stops at `failed:prepare`; see the
-/// closing note of 2026-12-14. Run with `cargo test -- --ignored`.
+/// The whole repair on the simulated cell: scanned through M119 programs,
+/// aligned, extracted, prepared and proved by the twin, milled on the
+/// simulated KFLOP, re-scanned against Ip, deposited through the PTA
+/// bridge interlocks, re-scanned against the nominal.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "prepare: the digital twin refuses the programs on simulated-cell scans (known, open)"]
 async fn a_repair_job_runs_from_created_to_printed_on_the_simulated_cell() {
     let dir = tempfile::tempdir().unwrap();
-    let (c, id, stop, server) = started_job(dir.path()).await;
+    // MENDCELL_KEEP_TEST_DIR=DIR keeps the job's data (artifacts, database)
+    // for a look after a failure.
+    let kept = std::env::var_os("MENDCELL_KEEP_TEST_DIR").map(std::path::PathBuf::from);
+    let data_dir = kept.as_deref().unwrap_or(dir.path());
+    let (c, id, stop, server) = started_job(data_dir).await;
     let job = c
         .wait_state(id, "awaiting_approval:machine", Duration::from_secs(600))
         .await;
@@ -273,9 +329,17 @@ async fn a_repair_job_runs_from_created_to_printed_on_the_simulated_cell() {
     let printed = c.artifact_json(&job, "deviation_printed").await;
     assert_eq!(printed["pass"], true, "{printed:#}");
 
-    // The cell ends idle with the arc off.
-    let status = c.get("/api/v1/cell/status").await;
-    assert_eq!(status["snapshot"]["torch"]["arc"], false);
+    // The cell ends idle with the arc off (the status is polled at
+    // `status_hz`, so the last program's end shows within a few periods).
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let status = loop {
+        let status = c.get("/api/v1/cell/status").await;
+        if status["snapshot"]["motion"]["state"] == "idle" || Instant::now() > deadline {
+            break status;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(status["snapshot"]["torch"]["arc"], false, "{status:#}");
     assert_eq!(status["snapshot"]["motion"]["state"], "idle", "{status:#}");
     let _ = stop.send(());
     server.await.unwrap().unwrap();

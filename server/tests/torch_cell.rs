@@ -618,6 +618,16 @@ impl Motion for FakeMotion {
                             })
                             .await?;
                     }
+                    // As the KFLOP and grbl drivers hand a tool change over.
+                    Event::ToolChange { tool, line } => {
+                        actions
+                            .act(DeviceAction {
+                                code: 6,
+                                p: Some(f64::from(*tool)),
+                                line: *line,
+                            })
+                            .await?;
+                    }
                     _ => {}
                 }
             }
@@ -918,6 +928,28 @@ async fn silent_bridge_is_a_fault_and_its_watchdog_drops_the_arc() {
         stopped <= Duration::from_millis(420),
         "motion stopped after {stopped:?}"
     );
+}
+
+/// The cell has no tool changer: `T1 M6` for the mounted cutter passes,
+/// any other tool stops the program before it moves.
+#[tokio::test(start_paused = true)]
+async fn a_tool_change_must_name_the_mounted_cutter() {
+    let f = fixture().await;
+    f.cell
+        .run_program("m.nc", None, "T1 M6\nG1 X1 F600\n", ProgramKind::Mill)
+        .await
+        .unwrap();
+    let e = f
+        .cell
+        .run_program("m.nc", None, "T2 M6\nG1 X2 F600\n", ProgramKind::Mill)
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(e, CellError::Hardware(HardwareError::Interlock(_))),
+        "{e:?}"
+    );
+    assert!(e.to_string().contains("holds T1"), "{e}");
+    assert_eq!(f.motion.status.borrow().position.x, 1.0, "T2 program moved");
 }
 
 #[tokio::test(start_paused = true)]

@@ -113,6 +113,11 @@ const M_PILOT_OFF: u32 = 105;
 const M_GAS_ON: u32 = 106;
 const M_GAS_OFF: u32 = 107;
 const M_SCAN: u32 = 119;
+/// Program stop and optional stop, as the G-code front end hands them over.
+const M_PROGRAM_STOP: u32 = 0;
+const M_OPTIONAL_STOP: u32 = 1;
+/// Tool change, with the T number as its P.
+const M_TOOL_CHANGE: u32 = 6;
 
 /// What a program does, and so what it may switch on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -136,6 +141,9 @@ pub struct CellConfig {
     pub gcode: GcodeConfig,
     /// `sim` or `hardware`, for the snapshot.
     pub kind: String,
+    /// The cutter in the spindle (`[toolpath.mill] tool`): the cell has no
+    /// tool changer, so an M6 must ask for this one.
+    pub spindle_tool: u32,
 }
 
 impl CellConfig {
@@ -154,6 +162,7 @@ impl CellConfig {
             scan: settings.scanner.request(),
             gcode: GcodeConfig::default(),
             kind: if sim { "sim" } else { "hardware" }.to_owned(),
+            spindle_tool: settings.toolpath.mill.tool,
         })
     }
 }
@@ -245,6 +254,9 @@ struct State {
     arc_off_at: Option<Instant>,
     /// A feed hold put the arc out; resume strikes it again.
     arc_held: bool,
+    /// Why the e-stop latched last (an operator, a device fault): a program
+    /// the safe state stopped fails with this, not a bare "aborted".
+    latched_by: Option<String>,
 }
 
 struct Inner {
@@ -289,7 +301,10 @@ fn device_of(e: &HardwareError) -> &'static str {
         | HardwareError::Protocol { device, .. }
         | HardwareError::Device { device, .. } => device,
         HardwareError::Alarm(_) => "motion",
-        HardwareError::Interlock(_) | HardwareError::EStop | HardwareError::Aborted => "cell",
+        HardwareError::Interlock(_)
+        | HardwareError::EStop
+        | HardwareError::Stopped(_)
+        | HardwareError::Aborted => "cell",
     }
 }
 
@@ -326,6 +341,7 @@ impl Cell {
                 gas_on_since: None,
                 arc_off_at: None,
                 arc_held: false,
+                latched_by: None,
             }),
             snapshot,
             views,
@@ -464,6 +480,7 @@ impl Cell {
             s.estop = false;
             s.gas_on_since = None;
             s.arc_off_at = None;
+            s.latched_by = None;
         }
         tracing::info!("cell reset by {by}");
         self.inner.publish();
@@ -536,11 +553,19 @@ impl Cell {
             kind,
         };
         let result = self.inner.motion.run_program(&program, &handler).await;
-        let latched = self.inner.lock().estop;
+        let (latched, latched_by) = {
+            let s = self.inner.lock();
+            (s.estop, s.latched_by.clone())
+        };
         let result = match result {
-            // Latched while it ran (a fault the motion driver did not see
-            // as its own): not a success.
-            Ok(_) if latched => Err(HardwareError::EStop),
+            // Stopped by the cell's safe state (an e-stop, a device fault):
+            // the program fails with that cause, and the safe state has
+            // already run, so no second fault is announced.
+            Ok(_) | Err(HardwareError::Aborted | HardwareError::EStop) if latched => {
+                Err(HardwareError::Stopped(
+                    latched_by.unwrap_or_else(|| "the e-stop latched".to_owned()),
+                ))
+            }
             Ok(report) => {
                 // A program that leaves the torch on is finished here.
                 match self.inner.end_of_program().await {
@@ -604,6 +629,7 @@ impl Inner {
             s.estop = true;
             s.deposition_armed = false;
             s.arc_held = false;
+            s.latched_by = Some(why.to_owned());
         }
         let mut unconfirmed = Vec::new();
         // 1. The arc: it is what burns (issue #7: arc off before motion stop).
@@ -796,6 +822,25 @@ impl Inner {
                 Ok(())
             }
             M_SCAN => self.scan(line).await,
+            M_TOOL_CHANGE => {
+                let mounted = self.config.spindle_tool;
+                match action.p {
+                    Some(t) if t == f64::from(mounted) => Ok(()),
+                    Some(t) => Err(HardwareError::Interlock(format!(
+                        "T{t} M6 at line {line}: this cell has no tool changer and its spindle holds \
+                         T{mounted} ([toolpath.mill] tool); mount the tool and set it there, or post \
+                         the program for T{mounted}"
+                    ))),
+                    None => Err(HardwareError::Interlock(format!(
+                        "M6 at line {line} without a T word: which tool is unknown"
+                    ))),
+                }
+            }
+            M_PROGRAM_STOP | M_OPTIONAL_STOP => Err(HardwareError::Interlock(format!(
+                "M{} at line {line}: the cell does not stop a program to wait for an operator; \
+                 remove it and use the job's pause and the approval gates",
+                action.code
+            ))),
             code if code == self.config.cell.clearance_up_code => {
                 if self.torch.status().borrow().arc {
                     return Err(HardwareError::Interlock(format!(
@@ -816,8 +861,11 @@ impl Inner {
     }
 
     async fn scan(&self, line: usize) -> Result<(), HardwareError> {
+        // The frame is filed under the angles the table stands at now, read
+        // fresh: the last polled status can still hold the previous view's
+        // angles right after the move (a whole view merged 60° off).
+        let position = self.motion.position().await?;
         let view = self.scanner.scan(self.config.scan).await?;
-        let position = self.motion.status().borrow().position;
         let (program, job_id) = {
             let s = self.lock();
             let r = s.running.as_ref();

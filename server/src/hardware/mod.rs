@@ -162,6 +162,10 @@ pub enum HardwareError {
     Interlock(String),
     #[error("stopped by e-stop")]
     EStop,
+    /// The cell's safe state stopped a running program: why it latched (an
+    /// operator's e-stop, a device fault).
+    #[error("stopped: {0}")]
+    Stopped(String),
     #[error("aborted")]
     Aborted,
 }

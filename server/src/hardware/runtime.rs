@@ -153,6 +153,7 @@ impl CellRuntime {
         let motion_setup = super::motion::from_settings(&settings.motion, run_dir)?;
         let motion = motion_setup.motion.clone();
         let mut keep: Vec<Box<dyn std::any::Any + Send + Sync>> = Vec::new();
+        let table_reader = motion_setup.sim.as_ref().map(|sim| sim.table_reader());
         if let Some(sim) = motion_setup.sim {
             keep.push(Box::new(sim));
         }
@@ -172,6 +173,9 @@ impl CellRuntime {
         };
         let devices = super::cell::start_sim_devices(settings, scene).await?;
         let follow = devices.table.follow(motion.status());
+        if let Some(read) = table_reader {
+            devices.table.read_live(read);
+        }
         let part = devices.part.clone();
         let torch: Arc<dyn super::Torch> = Arc::new(devices.torch);
         let scanner: Arc<dyn super::Scanner> = Arc::new(devices.scanner);

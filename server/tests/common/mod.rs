@@ -2,6 +2,8 @@
 //! directory, SQLite and a scripted executor.
 #![allow(dead_code)]
 
+pub mod mtconnect;
+
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;

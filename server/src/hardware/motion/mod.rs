@@ -151,6 +151,28 @@ pub enum SimController {
     Grbl(grbl_sim::GrblSim),
 }
 
+impl SimController {
+    /// Reads the simulated table angles (a, b) in degrees, live.
+    pub fn table_reader(&self) -> crate::hardware::scanner::sim::TableReader {
+        match self {
+            SimController::Kflop(sim) => {
+                let read = sim.position_reader();
+                std::sync::Arc::new(move || {
+                    let p = read();
+                    (p.a, p.b)
+                })
+            }
+            SimController::Grbl(sim) => {
+                let read = sim.position_reader();
+                std::sync::Arc::new(move || {
+                    let p = read();
+                    (p.a, p.b)
+                })
+            }
+        }
+    }
+}
+
 /// The motion controller config.toml describes, and its simulator when
 /// `kind = "sim"`.
 pub struct MotionSetup {

@@ -127,6 +127,13 @@ impl<D: SimDevice> SimHandle<D> {
         lock(&self.device).position()
     }
 
+    /// A reader of the simulated position that outlives this borrow (the
+    /// simulated scanner renders the table where these axes are).
+    pub fn position_reader(&self) -> impl Fn() -> AxesPosition + Send + Sync + 'static {
+        let device = self.device.clone();
+        move || lock(&device).position()
+    }
+
     pub fn stats(&self) -> SimStats {
         lock(&self.device).stats().clone()
     }

@@ -29,17 +29,45 @@ use mend_geometry::TriMesh;
 /// Device name the simulated shim reports.
 pub const SIM_DEVICE: &str = "PhoXi-sim";
 
-/// The table's current angles (a yaw, b pitch), degrees.
-#[derive(Debug, Clone, Default)]
-pub struct SimTable(Arc<Mutex<(f64, f64)>>);
+/// Reads the simulated table's angles (a, b) in degrees where the motion
+/// simulator has them now.
+pub type TableReader = Arc<dyn Fn() -> (f64, f64) + Send + Sync>;
+
+/// The table's current angles (a yaw, b pitch), degrees: set by hand, or
+/// read live from the motion simulator.
+#[derive(Clone, Default)]
+pub struct SimTable {
+    angles: Arc<Mutex<(f64, f64)>>,
+    live: Arc<RwLock<Option<TableReader>>>,
+}
+
+impl std::fmt::Debug for SimTable {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SimTable")
+            .field("angles", &self.get())
+            .finish()
+    }
+}
 
 impl SimTable {
     pub fn set(&self, alpha_deg: f64, beta_deg: f64) {
-        *self.0.lock().unwrap_or_else(|e| e.into_inner()) = (alpha_deg, beta_deg);
+        *self.angles.lock().unwrap_or_else(|e| e.into_inner()) = (alpha_deg, beta_deg);
     }
 
     pub fn get(&self) -> (f64, f64) {
-        *self.0.lock().unwrap_or_else(|e| e.into_inner())
+        let live = self.live.read().unwrap_or_else(|e| e.into_inner()).clone();
+        match live {
+            Some(read) => read(),
+            None => *self.angles.lock().unwrap_or_else(|e| e.into_inner()),
+        }
+    }
+
+    /// Renders at the angles `read` gives at the moment of each frame. A
+    /// followed motion status lags the simulator by up to a poll period,
+    /// so a frame triggered right after a table move was rendered at the
+    /// previous view's angles; the simulator's own axes are the table.
+    pub fn read_live(&self, read: TableReader) {
+        *self.live.write().unwrap_or_else(|e| e.into_inner()) = Some(read);
     }
 
     /// Keeps the angles equal to A and B of a motion status until the

@@ -32,6 +32,10 @@ pub struct TorchSettings {
     pub post_flow_s: f64,
     /// Every command must be acknowledged within this, ms.
     pub ack_timeout_ms: u64,
+    /// Watchdog of the simulated bridge (`kind = "sim"` only), ms. The
+    /// firmware's is 300 ms on its own clock; a simulator that shares a
+    /// loaded host's CPU with the daemon can be given slack here.
+    pub sim_watchdog_ms: u64,
 }
 
 /// Which bridge the daemon talks to.
@@ -55,6 +59,7 @@ impl Default for TorchSettings {
             pre_flow_s: 2.0,
             post_flow_s: 3.0,
             ack_timeout_ms: 150,
+            sim_watchdog_ms: 300,
         }
     }
 }
@@ -80,6 +85,13 @@ impl TorchSettings {
                 return Err((key, v.to_string(), "0 to 60 s"));
             }
         }
+        if !(300..=10_000).contains(&self.sim_watchdog_ms) {
+            return Err((
+                "torch.sim_watchdog_ms",
+                self.sim_watchdog_ms.to_string(),
+                "300 (the firmware's) to 10000 ms",
+            ));
+        }
         if !(10..=5000).contains(&self.ack_timeout_ms) {
             return Err((
                 "torch.ack_timeout_ms",
@@ -102,7 +114,9 @@ pub async fn start_sim(
             device: "torch",
             detail: format!("config {key} = {value}: expected {expected}"),
         })?;
-    let (host, sim) = sim::BridgeSim::duplex();
+    let (host, sim) = sim::BridgeSim::duplex_with_watchdog(std::time::Duration::from_millis(
+        settings.sim_watchdog_ms,
+    ));
     let ack = std::time::Duration::from_millis(settings.ack_timeout_ms);
     let bridge = bridge::PtaBridge::connect(host, tables, ack).await?;
     Ok((bridge, sim))

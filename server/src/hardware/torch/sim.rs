@@ -133,8 +133,13 @@ impl BridgeSim {
     /// A bridge on one end of an in-memory link; the other end is returned
     /// for the driver.
     pub fn duplex() -> (tokio::io::DuplexStream, BridgeSim) {
+        BridgeSim::duplex_with_watchdog(WATCHDOG)
+    }
+
+    /// [`BridgeSim::duplex`] with another watchdog time.
+    pub fn duplex_with_watchdog(watchdog: Duration) -> (tokio::io::DuplexStream, BridgeSim) {
         let (host, bridge) = tokio::io::duplex(4096);
-        (host, BridgeSim::spawn(bridge))
+        (host, BridgeSim::spawn_with_watchdog(bridge, watchdog))
     }
 
     pub fn state(&self) -> BridgeState {
