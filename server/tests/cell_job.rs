@@ -4,7 +4,11 @@
 //! bridge driver, the simulated scanner shim over HTTP, the Cell's
 //! interlocks, and every geometry step on real generated scans.
 
+mod common;
+
 use std::time::{Duration, Instant};
+
+use common::mtconnect::{header_attr, validate, values_of};
 
 use mend_geometry::io::{self, StlFormat};
 use mendcell::auth::{new_secret, Role};
@@ -56,6 +60,32 @@ impl Client {
             .json()
             .await
             .unwrap()
+    }
+    async fn text(&self, path: &str) -> String {
+        self.http
+            .get(format!("{}{path}", self.base))
+            .bearer_auth(&self.token)
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap()
+    }
+    async fn motion(&self) -> Value {
+        self.get("/api/v1/cell/status").await["snapshot"]["motion"].clone()
+    }
+    /// Waits until the motion state is `want`; returns the motion status.
+    async fn wait_motion(&self, want: &str, limit: Duration) -> Value {
+        let deadline = Instant::now() + limit;
+        loop {
+            let m = self.motion().await;
+            if m["state"] == want {
+                return m;
+            }
+            assert!(Instant::now() < deadline, "motion still {m}, not {want}");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
     }
     async fn post(&self, path: &str) -> (u16, Value) {
         let r = self
@@ -171,39 +201,20 @@ async fn started_job(
     (c, id, stop, server)
 }
 
-/// Runs in CI: the simulated devices (motion on a pty, the bridge, the
-/// scanner shim over HTTP) scan the part through M119 programs, the daemon
-/// aligns and extracts the damage; then an e-stop stops the cell with the
-/// arc off and aborts the job.
+/// The simulated devices (motion on a pty, the bridge, the scanner shim
+/// over HTTP) scan the part through M119 programs, the daemon aligns and
+/// extracts the damage and plans; the operator approves milling, pauses
+/// the job (a feed hold), resumes it, and presses the e-stop. The MTConnect
+/// agent tells that story (issue 9): READY at the gate, then ACTIVE,
+/// FEED_HOLD, ACTIVE, STOPPED, positions moving, every document valid
+/// against the MTConnect 2.4 schemas.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_simulated_cell_scans_the_part_and_an_estop_stops_it() {
+async fn a_simulated_cell_job_is_held_resumed_and_stopped_and_mtconnect_tells_it() {
     let dir = tempfile::tempdir().unwrap();
     let (c, id, stop, server) = started_job(dir.path()).await;
-    let deadline = Instant::now() + Duration::from_secs(600);
-    let job = loop {
-        let job = c.get(&format!("/api/v1/jobs/{id}")).await;
-        let state = job["job"]["state"].as_str().unwrap_or("").to_owned();
-        assert!(
-            !state.starts_with("failed:scan")
-                && !state.starts_with("failed:align")
-                && !state.starts_with("failed:extract"),
-            "{state}: {:#}",
-            job["transitions"]
-        );
-        if job["artifacts"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .any(|a| a["kind"] == "report")
-        {
-            break job;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "no damage report after 600 s; job is {state}"
-        );
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    };
+    let job = c
+        .wait_state(id, "awaiting_approval:machine", Duration::from_secs(600))
+        .await;
     let artifacts = job["artifacts"].as_array().unwrap();
     assert_eq!(
         artifacts.iter().filter(|a| a["kind"] == "raw_view").count(),
@@ -267,6 +278,64 @@ async fn the_simulated_cell_scans_the_part_and_an_estop_stops_it() {
         report["damage"]
     );
 
+    // At the gate the cell is idle: READY.
+    let current = c.text("/mtconnect/current").await;
+    validate(&current);
+    assert_eq!(values_of(&current, "execution"), ["READY"], "at the gate");
+    let from = header_attr(&current, "nextSequence");
+
+    let (code, body) = c.post(&format!("/api/v1/jobs/{id}/approve")).await;
+    assert_eq!(code, 200, "{body}");
+    let started = c.wait_motion("running", Duration::from_secs(60)).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+
+    // Pause: a feed hold. Motion stops where it is, the arc is off, the
+    // program stays loaded.
+    let (code, body) = c.post(&format!("/api/v1/jobs/{id}/pause")).await;
+    assert_eq!(code, 200, "{body}");
+    let held = c.wait_motion("hold", Duration::from_secs(10)).await;
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    let still = c.motion().await;
+    assert_eq!(still["state"], "hold", "{still}");
+    assert_eq!(
+        still["position"], held["position"],
+        "nothing moves in a hold"
+    );
+    assert_ne!(held["position"], started["position"], "it had been cutting");
+    let job = c.get(&format!("/api/v1/jobs/{id}")).await;
+    assert_eq!(job["job"]["state"], "paused:machine");
+
+    // Resume: the same program goes on from where it stopped.
+    let (code, body) = c.post(&format!("/api/v1/jobs/{id}/resume")).await;
+    assert_eq!(code, 200, "{body}");
+    c.wait_motion("running", Duration::from_secs(10)).await;
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while c.motion().await["position"] == held["position"] {
+        assert!(
+            Instant::now() < deadline,
+            "motion did not go on after resume"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let job = c.get(&format!("/api/v1/jobs/{id}")).await;
+    assert_eq!(job["job"]["state"], "running:machine");
+    // The agent samples the cell at `status_hz`: the e-stop comes once it
+    // has seen the program going again.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let current = c.text("/mtconnect/current").await;
+        if values_of(&current, "execution") == ["ACTIVE"] {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "MTConnect never showed ACTIVE after the resume: {:?}",
+            values_of(&current, "execution")
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+
+    // E-stop: the cell stops with the arc off and the job is aborted.
     let (code, body) = c.post("/api/v1/cell/estop").await;
     assert_eq!(code, 200, "{body}");
     tokio::time::sleep(Duration::from_millis(300)).await;
@@ -276,10 +345,44 @@ async fn the_simulated_cell_scans_the_part_and_an_estop_stops_it() {
     let job = c.get(&format!("/api/v1/jobs/{id}")).await;
     let state = job["job"]["state"].as_str().unwrap_or("");
     assert!(
-        state.starts_with("aborted")
-            || state.starts_with("failed")
-            || state.starts_with("awaiting_approval"),
+        state == "aborted" || state == "failed:machine",
         "after the e-stop the job is {state}"
+    );
+
+    // The agent's buffer from the gate on tells the story.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let sample = loop {
+        let sample = c
+            .text(&format!("/mtconnect/sample?from={from}&count=10000"))
+            .await;
+        if values_of(&sample, "execution").last().map(String::as_str) == Some("STOPPED")
+            || Instant::now() > deadline
+        {
+            break sample;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    validate(&sample);
+    assert_eq!(
+        values_of(&sample, "execution"),
+        ["ACTIVE", "FEED_HOLD", "ACTIVE", "STOPPED"],
+        "EXECUTION after the gate"
+    );
+    let x: Vec<f64> = values_of(&sample, "x_pos")
+        .iter()
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert!(x.len() >= 3, "X moved while milling: {x:?}");
+    assert!(
+        values_of(&sample, "program")
+            .iter()
+            .any(|p| p.contains("mill")),
+        "the mill program is the current program: {:?}",
+        values_of(&sample, "program")
+    );
+    assert_eq!(
+        values_of(&sample, "estop").last().map(String::as_str),
+        Some("TRIGGERED")
     );
     let _ = stop.send(());
     server.await.unwrap().unwrap();

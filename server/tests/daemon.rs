@@ -318,9 +318,12 @@ async fn pause_resume_abort_and_estop_go_through_the_hardware_stop() {
     assert_eq!(s, 200, "{b}");
     assert_eq!(b["job"]["state"], "paused:scan");
     assert_eq!(
-        executor.hardware_stops(),
-        1,
-        "pausing a scan stops the table"
+        (
+            executor.hardware_stops(),
+            executor.hardware_holds_and_resumes()
+        ),
+        (0, (1, 0)),
+        "pausing a scan is a feed hold, not a stop"
     );
     let (s, b) = app
         .post(&format!("/api/v1/jobs/{id}/resume"), &app.operator)
@@ -328,6 +331,16 @@ async fn pause_resume_abort_and_estop_go_through_the_hardware_stop() {
     assert_eq!((s, b["job"]["state"].as_str()), (200, Some("running:scan")));
     ws.until_state(id, "running:scan").await;
     ws.until_state(id, "running:scan").await;
+    assert_eq!(
+        executor.hardware_holds_and_resumes(),
+        (1, 1),
+        "resuming continues the held program"
+    );
+    assert_eq!(
+        executor.calls(),
+        [Step::Scan],
+        "the scan step was not run again"
+    );
 
     // E-stop: any role, aborts the running job, hardware stops first.
     let (s, b) = app.post("/api/v1/cell/estop", &app.viewer).await;
@@ -336,8 +349,8 @@ async fn pause_resume_abort_and_estop_go_through_the_hardware_stop() {
     assert_eq!(app.state(id).await, "aborted");
     assert_eq!(
         executor.hardware_stops(),
-        3,
-        "pause, e-stop, and the abort of the scan"
+        2,
+        "the e-stop, and the abort of the scan"
     );
     let (s, _) = app
         .post(&format!("/api/v1/jobs/{id}/abort"), &app.operator)

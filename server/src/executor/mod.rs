@@ -73,6 +73,22 @@ pub trait CellOps: Send + Sync + 'static {
     ) -> BoxFuture<'_, Result<ProgramReport, HardwareError>>;
     /// Arc off first, then motion stopped.
     fn stop(&self) -> BoxFuture<'_, ()>;
+    /// Feed hold (the arc out first); the program stays loaded.
+    fn feed_hold(&self) -> BoxFuture<'_, Result<(), HardwareError>> {
+        Box::pin(async {
+            Err(HardwareError::Interlock(
+                "this cell cannot hold a program".into(),
+            ))
+        })
+    }
+    /// Continues after a feed hold, under the same interlocks.
+    fn resume(&self) -> BoxFuture<'_, Result<(), HardwareError>> {
+        Box::pin(async {
+            Err(HardwareError::Interlock(
+                "this cell cannot resume a held program".into(),
+            ))
+        })
+    }
     /// The calibration in use now.
     fn calibration(&self) -> Calibration;
     /// See [`SimHint`]; a real cell does nothing.
@@ -112,5 +128,15 @@ impl StepExecutor for CellExecutor {
     fn stop_hardware(&self) -> BoxFuture<'static, ()> {
         let cell = self.cell.clone();
         Box::pin(async move { cell.stop().await })
+    }
+
+    fn hold_hardware(&self) -> BoxFuture<'static, Result<(), String>> {
+        let cell = self.cell.clone();
+        Box::pin(async move { cell.feed_hold().await.map_err(|e| e.to_string()) })
+    }
+
+    fn resume_hardware(&self) -> BoxFuture<'static, Result<(), String>> {
+        let cell = self.cell.clone();
+        Box::pin(async move { cell.resume().await.map_err(|e| e.to_string()) })
     }
 }

@@ -336,6 +336,14 @@ impl CellOps for CellRuntime {
         Box::pin(async move { self.cell.estop("job stop").await })
     }
 
+    fn feed_hold(&self) -> BoxFuture<'_, Result<(), HardwareError>> {
+        Box::pin(self.cell.feed_hold())
+    }
+
+    fn resume(&self) -> BoxFuture<'_, Result<(), HardwareError>> {
+        Box::pin(self.cell.resume())
+    }
+
     fn calibration(&self) -> Calibration {
         self.calibration.clone()
     }

@@ -94,6 +94,16 @@ pub trait StepExecutor: Send + Sync + 'static {
     fn run(&self, ctx: StepContext) -> BoxFuture<'static, Result<StepOutput, StepError>>;
     /// Brings motion and the arc to a safe stop now.
     fn stop_hardware(&self) -> BoxFuture<'static, ()>;
+    /// Feed hold of the running program (a paused hardware step). An
+    /// executor without hardware to hold says so, and the runner stops the
+    /// hardware instead.
+    fn hold_hardware(&self) -> BoxFuture<'static, Result<(), String>> {
+        Box::pin(async { Err("this executor cannot hold a program".to_owned()) })
+    }
+    /// Continues the held program.
+    fn resume_hardware(&self) -> BoxFuture<'static, Result<(), String>> {
+        Box::pin(async { Err("this executor cannot resume a held program".to_owned()) })
+    }
 }
 
 /// Runs blocking work on tokio's blocking pool inside the caller's tracing span.
@@ -124,6 +134,8 @@ pub struct ScriptedExecutor {
     gates: std::sync::Mutex<HashMap<Step, Arc<Semaphore>>>,
     calls: std::sync::Mutex<Vec<Step>>,
     hardware_stops: AtomicU64,
+    hardware_holds: AtomicU64,
+    hardware_resumes: AtomicU64,
 }
 
 impl ScriptedExecutor {
@@ -152,6 +164,14 @@ impl ScriptedExecutor {
     /// How often the hardware was told to stop.
     pub fn hardware_stops(&self) -> u64 {
         self.hardware_stops.load(Ordering::SeqCst)
+    }
+
+    /// How often the hardware was told to feed-hold, and to resume.
+    pub fn hardware_holds_and_resumes(&self) -> (u64, u64) {
+        (
+            self.hardware_holds.load(Ordering::SeqCst),
+            self.hardware_resumes.load(Ordering::SeqCst),
+        )
     }
 
     fn gate(&self, step: Step) -> Arc<Semaphore> {
@@ -209,6 +229,16 @@ impl StepExecutor for ScriptedExecutor {
     fn stop_hardware(&self) -> BoxFuture<'static, ()> {
         self.hardware_stops.fetch_add(1, Ordering::SeqCst);
         Box::pin(async {})
+    }
+
+    fn hold_hardware(&self) -> BoxFuture<'static, Result<(), String>> {
+        self.hardware_holds.fetch_add(1, Ordering::SeqCst);
+        Box::pin(async { Ok(()) })
+    }
+
+    fn resume_hardware(&self) -> BoxFuture<'static, Result<(), String>> {
+        self.hardware_resumes.fetch_add(1, Ordering::SeqCst);
+        Box::pin(async { Ok(()) })
     }
 }
 
@@ -309,6 +339,7 @@ impl Runner {
             .store
             .jobs_in(&[
                 "running",
+                "paused",
                 "scanned",
                 "aligned",
                 "extracted",
@@ -410,6 +441,20 @@ impl Runner {
                         transition: transition.clone(),
                     }),
                     Action::StopHardware => self.inner.executor.stop_hardware().await,
+                    // A hold or resume the cell refuses stops it safely
+                    // instead; the held step then fails with the reason.
+                    Action::HoldHardware => {
+                        if let Err(e) = self.inner.executor.hold_hardware().await {
+                            tracing::warn!(job_id, error = %e, "feed hold refused; stopping the cell");
+                            self.inner.executor.stop_hardware().await;
+                        }
+                    }
+                    Action::ResumeHardware => {
+                        if let Err(e) = self.inner.executor.resume_hardware().await {
+                            tracing::warn!(job_id, error = %e, "resume refused; stopping the cell");
+                            self.inner.executor.stop_hardware().await;
+                        }
+                    }
                     Action::CancelStep => {
                         if let Some(r) = running.remove(&job_id) {
                             r.task.abort();

@@ -264,6 +264,11 @@ pub enum Action {
     CancelStep,
     /// Bring motion and the arc to a safe stop (through the hardware stop path).
     StopHardware,
+    /// Feed hold: motion decelerates to a stop and the arc goes out; the
+    /// step's program stays loaded, its task keeps waiting.
+    HoldHardware,
+    /// Continue the held program where it stopped.
+    ResumeHardware,
     /// Continue the pipeline: apply `Start` as the runner.
     Advance,
     /// Announce the transition to subscribers (after it is persisted).
@@ -318,6 +323,11 @@ pub fn step(state: State, event: &Event) -> Result<(State, Vec<Action>), Rejecte
     match (state, event) {
         (_, Event::Abort) if state.is_final() => Err(reject("the job is finished")),
         (State::Running(s), Event::Abort) => Ok((State::Aborted, stop(s))),
+        // A held program is still loaded: abort stops it for good.
+        (State::Paused(s), Event::Abort) if s.moves_hardware() => Ok((
+            State::Aborted,
+            vec![StopHardware, CancelStep, AnnounceEvent],
+        )),
         (_, Event::Abort) => Ok((State::Aborted, vec![AnnounceEvent])),
 
         (State::Running(s), Event::StepSucceeded { .. }) => {
@@ -336,12 +346,31 @@ pub fn step(state: State, event: &Event) -> Result<(State, Vec<Action>), Rejecte
             actions.push(AnnounceEvent);
             Ok((State::Failed(s), actions))
         }
+        // A held step can still end: its program had finished when the
+        // hold came, or a fault stopped it. The pause holds the job at the
+        // milestone (no advance).
+        (State::Paused(s), Event::StepSucceeded { .. }) if s.moves_hardware() => {
+            Ok((s.milestone(), vec![AnnounceEvent]))
+        }
+        (State::Paused(s), Event::StepFailed { .. }) if s.moves_hardware() => {
+            Ok((State::Failed(s), vec![StopHardware, AnnounceEvent]))
+        }
         (_, Event::StepSucceeded { .. } | Event::StepFailed { .. }) => Err(reject(
             "no step is running (a late result of a stopped step is ignored)",
         )),
 
+        // Pausing a step that moves the cell is a feed hold, and resuming
+        // continues the program: re-running a deposition from its start
+        // would deposit its layers twice. Geometry steps are cancelled and
+        // run again.
+        (State::Running(s), Event::Pause) if s.moves_hardware() => {
+            Ok((State::Paused(s), vec![HoldHardware, AnnounceEvent]))
+        }
         (State::Running(s), Event::Pause) => Ok((State::Paused(s), stop(s))),
         (_, Event::Pause) => Err(reject("only a running job can be paused")),
+        (State::Paused(s), Event::Resume) if s.moves_hardware() => {
+            Ok((State::Running(s), vec![ResumeHardware, AnnounceEvent]))
+        }
         (State::Paused(s), Event::Resume) => Ok(run(s)),
         (_, Event::Resume) => Err(reject("only a paused job can be resumed")),
 
@@ -352,6 +381,16 @@ pub fn step(state: State, event: &Event) -> Result<(State, Vec<Action>), Rejecte
         (_, Event::Retry) => Err(reject("only a failed or interrupted job can be retried")),
 
         (State::Running(s), Event::DaemonRestarted) => {
+            let mut actions = Vec::new();
+            if s.moves_hardware() {
+                actions.push(StopHardware);
+            }
+            actions.push(AnnounceEvent);
+            Ok((State::Interrupted(s), actions))
+        }
+        // After a restart nothing resumes by itself: a held program is gone
+        // with the daemon, a paused geometry step waits for a retry.
+        (State::Paused(s), Event::DaemonRestarted) => {
             let mut actions = Vec::new();
             if s.moves_hardware() {
                 actions.push(StopHardware);
@@ -399,7 +438,8 @@ mod tests {
     ];
 
     /// Every accepted (state, event) pair: resulting state and actions
-    /// (run:S = RunStep, cancel, stop = StopHardware, advance, announce).
+    /// (run:S = RunStep, cancel, stop = StopHardware, hold = HoldHardware,
+    /// continue = ResumeHardware, advance, announce).
     /// Every pair not listed here must be rejected.
     const ACCEPTED: &str = "
         created                   start   running:scan              run:scan announce
@@ -422,7 +462,7 @@ mod tests {
 
         running:scan              ok      scanned                   announce advance
         running:scan              fail    failed:scan               stop announce
-        running:scan              pause   paused:scan               stop cancel announce
+        running:scan              pause   paused:scan               hold announce
         running:scan              abort   aborted                   stop cancel announce
         running:scan              restart interrupted:scan          stop announce
         running:align             ok      aligned                   announce advance
@@ -442,12 +482,12 @@ mod tests {
         running:prepare           restart interrupted:prepare       announce
         running:machine           ok      machined                  announce advance
         running:machine           fail    failed:machine            stop announce
-        running:machine           pause   paused:machine            stop cancel announce
+        running:machine           pause   paused:machine            hold announce
         running:machine           abort   aborted                   stop cancel announce
         running:machine           restart interrupted:machine       stop announce
         running:print             ok      printed                   announce
         running:print             fail    failed:print              stop announce
-        running:print             pause   paused:print              stop cancel announce
+        running:print             pause   paused:print              hold announce
         running:print             abort   aborted                   stop cancel announce
         running:print             restart interrupted:print         stop announce
 
@@ -456,18 +496,30 @@ mod tests {
         awaiting_approval:print   approve running:print             run:print announce
         awaiting_approval:print   abort   aborted                   announce
 
-        paused:scan               resume  running:scan              run:scan announce
-        paused:scan               abort   aborted                   announce
+        paused:scan               resume  running:scan              continue announce
+        paused:scan               abort   aborted                   stop cancel announce
+        paused:scan               ok      scanned                   announce
+        paused:scan               fail    failed:scan               stop announce
+        paused:scan               restart interrupted:scan          stop announce
         paused:align              resume  running:align             run:align announce
         paused:align              abort   aborted                   announce
+        paused:align              restart interrupted:align         announce
         paused:extract            resume  running:extract           run:extract announce
         paused:extract            abort   aborted                   announce
+        paused:extract            restart interrupted:extract       announce
         paused:prepare            resume  running:prepare           run:prepare announce
         paused:prepare            abort   aborted                   announce
-        paused:machine            resume  running:machine           run:machine announce
-        paused:machine            abort   aborted                   announce
-        paused:print              resume  running:print             run:print announce
-        paused:print              abort   aborted                   announce
+        paused:prepare            restart interrupted:prepare       announce
+        paused:machine            resume  running:machine           continue announce
+        paused:machine            abort   aborted                   stop cancel announce
+        paused:machine            ok      machined                  announce
+        paused:machine            fail    failed:machine            stop announce
+        paused:machine            restart interrupted:machine       stop announce
+        paused:print              resume  running:print             continue announce
+        paused:print              abort   aborted                   stop cancel announce
+        paused:print              ok      printed                   announce
+        paused:print              fail    failed:print              stop announce
+        paused:print              restart interrupted:print         stop announce
 
         failed:scan               retry   running:scan              run:scan announce
         failed:scan               abort   aborted                   announce
@@ -501,6 +553,8 @@ mod tests {
             Action::RunStep(s) => format!("run:{s}"),
             Action::CancelStep => "cancel".into(),
             Action::StopHardware => "stop".into(),
+            Action::HoldHardware => "hold".into(),
+            Action::ResumeHardware => "continue".into(),
             Action::Advance => "advance".into(),
             Action::AnnounceEvent => "announce".into(),
         }
@@ -554,7 +608,7 @@ mod tests {
             }
         }
         assert_eq!(checked, 34 * 9);
-        assert_eq!(expected.len(), 87);
+        assert_eq!(expected.len(), 99);
     }
 
     #[test]
