@@ -3,7 +3,8 @@
 //! but merged with one that is off by 0.5° and 0.5 mm must still merge to
 //! within the scanner noise when `merge.refine` is on (multi-view ICP,
 //! registration/merge.rs), and must not without it, which is what shows the
-//! refinement does the work.
+//! refinement does the work. (Measured: 0.475 mm RMS without refinement,
+//! 0.009 mm with it; 0.009 mm when the calibration was right to begin with.)
 //!
 //! The error measured is the views' disagreement with each other: refinement
 //! holds view 0 fixed, so the whole merged cloud keeps view 0's share of the
@@ -107,8 +108,6 @@ fn merge_error(case: &Drifted, merged: &Merged) -> (f64, f64) {
 }
 
 #[test]
-#[ignore = "fails today: refinement takes the die's views from 0.48 to 0.34 mm RMS apart, \
-            not within the 0.3 mm noise (each view keeps ~0.2° off); issue 3 open item"]
 fn refinement_absorbs_a_half_degree_half_millimetre_calibration_drift() {
     let case = drifted_case();
     let plain = MergeConfig {

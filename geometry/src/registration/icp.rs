@@ -63,7 +63,7 @@ pub struct IcpResult {
     pub scale_mm: f64,
 }
 
-fn tukey_weight(r: f64, c: f64) -> f64 {
+pub(crate) fn tukey_weight(r: f64, c: f64) -> f64 {
     let u = r / c;
     if u.abs() >= 1.0 {
         0.0

@@ -1,12 +1,15 @@
 //! Merging raw views into the machine frame (thesis §3.2, DESIGN.md
 //! "Frames"): `point_in_machine = posed_from_home(a,b)^-1 · machine_from_scanner
-//! · point_in_scanner`, then, when asked, multi-view refinement: each view is
-//! registered by point-to-plane ICP onto the union of the others, round by
-//! round with the first view held fixed (the thesis traced its 0.2–0.3 mm
-//! errors to calibration drift; refinement absorbs a calibration that is off
-//! by a fraction of a degree and millimetre).
+//! · point_in_scanner`, then, when asked, multi-view refinement: all views
+//! are registered onto each other at once by point-to-plane ICP with the
+//! first view held fixed (the thesis traced its 0.2–0.3 mm errors to
+//! calibration drift; refinement absorbs a calibration that is off by a
+//! fraction of a degree and millimetre).
 
-use super::icp::{icp_point_to_plane, IcpConfig, Target};
+use nalgebra::{Matrix6, Translation3, UnitQuaternion, Vector6};
+use rayon::prelude::*;
+
+use super::icp::{tukey_weight, IcpConfig};
 use crate::cloud::filter::voxel_downsample;
 use crate::cloud::normals::estimate_normals;
 use crate::cloud::{PointCloud, PointIndex};
@@ -28,7 +31,9 @@ pub struct MergeConfig {
     pub refine: bool,
     /// Voxel for the refinement clouds (mm).
     pub refine_voxel_mm: f64,
-    /// Refinement rounds over all views.
+    /// Refinement passes: at most `rounds × icp.max_iterations` joint steps,
+    /// each pairing every view with every other and moving all of them at
+    /// once; fewer when no view moves by more than the ICP tolerances.
     pub rounds: usize,
     pub icp: IcpConfig,
 }
@@ -90,6 +95,8 @@ pub struct MergeBuilder<'a> {
     config: &'a MergeConfig,
     cloud: PointCloud,
     kinematic: Vec<Isometry3>,
+    /// Per view: `posed_from_home(a, b)` (refinement only).
+    posed: Vec<Isometry3>,
     /// Thinned copies in the scanner frame, with normals (refinement only).
     thin: Vec<PointCloud>,
     view_ranges: Vec<std::ops::Range<usize>>,
@@ -107,6 +114,7 @@ impl<'a> MergeBuilder<'a> {
             config,
             cloud: PointCloud::default(),
             kinematic: Vec::new(),
+            posed: Vec::new(),
             thin: Vec::new(),
             view_ranges: Vec::new(),
         }
@@ -144,20 +152,24 @@ impl<'a> MergeBuilder<'a> {
         }
         self.view_ranges.push(start..self.cloud.points.len());
         self.kinematic.push(pose);
+        self.posed
+            .push(self.table.posed_from_home(view.alpha_deg, view.beta_deg));
     }
 
     /// Refines (when configured) and returns the merged cloud.
     pub fn finish(self) -> Merged {
         let MergeBuilder {
+            machine_from_scanner,
             config,
             mut cloud,
             kinematic,
+            posed,
             thin,
             view_ranges,
             ..
         } = self;
         let machine_from_view = if config.refine && kinematic.len() > 1 {
-            refine(&thin, kinematic.clone(), config)
+            refine(&thin, &posed, machine_from_scanner, config)
         } else {
             kinematic.clone()
         };
@@ -193,38 +205,179 @@ impl<'a> MergeBuilder<'a> {
     }
 }
 
-/// Multi-view refinement: round by round, each view but the first is
-/// registered by point-to-plane ICP onto the union of the others.
+/// Multi-view refinement of the calibration (simultaneous registration as
+/// in Neugebauer 1997 and Pulli 1999 §3, with the table's kinematics as the
+/// link between the views): every view is `home_from_posed_i · D ·
+/// machine_from_scanner`, and one rigid correction D of the calibration,
+/// shared by all views, is found so that each thinned point of view i and
+/// its nearest point of every other view j (within
+/// `icp.max_correspondence_mm`, normals within 60°) agree along the
+/// normal: r = n·(T_i p − T_j q), Tukey weights with the adaptive scale of
+/// icp.rs, one linear least-squares step per pairing. The result keeps view
+/// 0 where the kinematics put it (the whole cloud moves by one rigid offset,
+/// which the alignment to the nominal absorbs).
+///
+/// One correction per view instead (each view registered onto the others,
+/// alone or all at once) leaves the views free to slide along walls that
+/// only their neighbours see: on the die seen from six yaws the weakest
+/// direction of that problem is a group of views sliding sideways, held by
+/// ~50 pair weights against ~10⁷ for the strongest, and scanner noise moves
+/// the views along it by ~0.09 mm. The drift the thesis traced is in the
+/// calibration, which all views share: six unknowns that 10⁵ pairs pin down.
 fn refine(
     thin: &[PointCloud],
-    mut machine_from_view: Vec<Isometry3>,
+    posed_from_home: &[Isometry3],
+    machine_from_scanner: &Isometry3,
     config: &MergeConfig,
 ) -> Vec<Isometry3> {
-    for _ in 0..config.rounds {
-        for i in 1..thin.len() {
-            let mut others = PointCloud::default();
-            for (j, c) in thin.iter().enumerate() {
-                if j != i {
-                    let mut moved = c.clone();
-                    moved.transform(&machine_from_view[j]);
-                    others.extend(&moved);
-                }
-            }
-            let Some(normals) = others.normals.as_deref() else {
-                continue;
-            };
-            let index = PointIndex::new(&others.points);
-            let target = Target {
-                points: &others.points,
-                normals,
-                index: &index,
-            };
-            let result =
-                icp_point_to_plane(&thin[i].points, &target, machine_from_view[i], &config.icp);
-            if result.inlier_fraction > 0.2 && result.rms_mm.is_finite() {
-                machine_from_view[i] = result.target_from_source;
-            }
+    let n = thin.len();
+    let views = |d: &Isometry3| -> Vec<Isometry3> {
+        posed_from_home
+            .iter()
+            .map(|p| p.inverse() * d * machine_from_scanner)
+            .collect()
+    };
+    let identity = Isometry3::identity();
+    if n < 2 || thin.iter().any(|c| c.normals.is_none()) {
+        return views(&identity);
+    }
+    let indices: Vec<PointIndex> = thin.iter().map(|c| PointIndex::new(&c.points)).collect();
+    // D acts in the posed frame (the calibration's own); its residuals are
+    // linearised about the part's centre there, where the rotation and
+    // translation columns are of similar size.
+    let total: usize = thin.iter().map(PointCloud::len).sum();
+    let centre = thin
+        .iter()
+        .flat_map(|c| c.points.iter().map(|p| (machine_from_scanner * p).coords))
+        .fold(Vector3::zeros(), |a, p| a + p)
+        / total.max(1) as f64;
+    let to_centre = Isometry3::translation(centre.x, centre.y, centre.z);
+    let icp = &config.icp;
+    let pairs: Vec<(usize, usize)> = (0..n)
+        .flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j)))
+        .collect();
+    let mut drift = identity;
+    let mut scale = icp.tukey_scale_mm;
+    for _ in 0..config.rounds.max(1) * icp.max_iterations.max(1) {
+        let machine_from_view = views(&drift);
+        let matched: Vec<Vec<Pair>> = pairs
+            .par_iter()
+            .map(|&(i, j)| {
+                pair_up(
+                    [&thin[i], &thin[j]],
+                    &indices[j],
+                    [&machine_from_view[i], &machine_from_view[j]],
+                    [&posed_from_home[i], &posed_from_home[j]],
+                    &centre,
+                    icp.max_correspondence_mm,
+                )
+            })
+            .collect();
+        let mut abs: Vec<f64> = matched.iter().flatten().map(|m| m.r.abs()).collect();
+        if abs.len() < 6 {
+            break;
+        }
+        if icp.adaptive_scale {
+            let mid = abs.len() / 2;
+            abs.select_nth_unstable_by(mid, f64::total_cmp);
+            scale = (4.685 * 1.4826 * abs[mid]).clamp(icp.min_scale_mm, icp.tukey_scale_mm);
+        }
+        let (mut h, g) = matched
+            .par_iter()
+            .flatten()
+            .fold(
+                || (Matrix6::zeros(), Vector6::zeros()),
+                |(h, g), m| {
+                    let w = tukey_weight(m.r, scale);
+                    (h + w * m.j * m.j.transpose(), g - w * m.r * m.j)
+                },
+            )
+            .reduce(
+                || (Matrix6::zeros(), Vector6::zeros()),
+                |a, b| (a.0 + b.0, a.1 + b.1),
+            );
+        // Corrections that move every view alike (about and along the yaw
+        // axis, with the table always pitched the same) change no residual:
+        // a little damping keeps them at zero.
+        let damping = 1e-9 * h.trace().max(1e-12);
+        for k in 0..6 {
+            h[(k, k)] += damping;
+        }
+        let Some(xi) = h.cholesky().map(|c| c.solve(&g)) else {
+            break;
+        };
+        let rotation = Vector3::new(xi[0], xi[1], xi[2]);
+        let translation = Vector3::new(xi[3], xi[4], xi[5]);
+        let update = Isometry3::from_parts(
+            Translation3::from(translation),
+            UnitQuaternion::from_scaled_axis(rotation),
+        );
+        drift = to_centre * update * to_centre.inverse() * drift;
+        if rotation.norm() < icp.rotation_tolerance_rad
+            && translation.norm() < icp.translation_tolerance_mm
+        {
+            break;
         }
     }
-    machine_from_view
+    // View 0 stays where the kinematics put it.
+    let machine_from_view = views(&drift);
+    let hold = views(&identity)[0] * machine_from_view[0].inverse();
+    machine_from_view.iter().map(|t| hold * t).collect()
+}
+
+/// A matched pair: its residual (mm) and the residual's derivative with
+/// respect to the calibration correction ξ = [ω; t] about the centre.
+struct Pair {
+    r: f64,
+    j: Vector6<f64>,
+}
+
+/// Each point of view i (`clouds[0]`, placed by `machine_from_view[0]`)
+/// with its nearest point of view j (indexed in its own frame) within
+/// `max_mm` and a normal within 60°. With u = posed_from_home · x the
+/// point in the calibration's frame and m = R_posed · n the normal there,
+/// ∂r/∂ω = (u_p − c) × m_i − (u_q − c) × m_j and ∂r/∂t = m_i − m_j.
+fn pair_up(
+    clouds: [&PointCloud; 2],
+    target_index: &PointIndex,
+    machine_from_view: [&Isometry3; 2],
+    posed_from_home: [&Isometry3; 2],
+    centre: &Vector3,
+    max_mm: f64,
+) -> Vec<Pair> {
+    let [source, target] = clouds;
+    let (Some(source_normals), Some(target_normals)) =
+        (source.normals.as_deref(), target.normals.as_deref())
+    else {
+        return Vec::new();
+    };
+    let target_from_source = machine_from_view[1].inverse() * machine_from_view[0];
+    source
+        .points
+        .iter()
+        .zip(source_normals)
+        .filter_map(|(p, np)| {
+            let (k, d) = target_index.nearest(&(target_from_source * p))?;
+            let nq_local = target_normals[k];
+            if d > max_mm || (target_from_source.rotation * np).dot(&nq_local) < 0.5 {
+                return None;
+            }
+            let pm = machine_from_view[0] * p;
+            let qm = machine_from_view[1] * target.points[k];
+            let n = machine_from_view[1].rotation * nq_local;
+            let r = (pm - qm).dot(&n);
+            let (mi, mj) = (
+                posed_from_home[0].rotation * n,
+                posed_from_home[1].rotation * n,
+            );
+            let up = (posed_from_home[0] * pm).coords - centre;
+            let uq = (posed_from_home[1] * qm).coords - centre;
+            let w = up.cross(&mi) - uq.cross(&mj);
+            let t = mi - mj;
+            Some(Pair {
+                r,
+                j: Vector6::new(w.x, w.y, w.z, t.x, t.y, t.z),
+            })
+        })
+        .collect()
 }
