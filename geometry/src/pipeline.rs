@@ -1,13 +1,16 @@
 //! The scan-to-damage sequence (thesis chapter 3, §3.3–3.5) as one pure
-//! function: clean → sample the nominal → align → extract → (re-align
-//! without the damage → extract again). No clock: the caller times the
-//! stages through the `on_stage` callback.
+//! function: clean → sample the nominal, and beside it the global
+//! alignment → extract → fine alignment without the damage → extract
+//! again. No clock: the caller times the stages through the `on_stage`
+//! callback; `Stage::Sample` covers the sampling and the global alignment
+//! (they run at once), `Stage::Align` is empty, `Stage::Realign` is the
+//! fine alignment and the final extraction.
 
 use crate::cloud::filter::{
     bright_enough, crop, dense_enough, largest_component, point_spacing, WorkVolume,
 };
 use crate::cloud::normals::estimate_normals;
-use crate::cloud::sampling::sample_with_spacing;
+use crate::cloud::sampling::{sample_uniform, sample_with_spacing};
 use crate::cloud::{PointCloud, PointIndex};
 use crate::damage::{self, Damage, DamageConfig};
 use crate::math::Point3;
@@ -223,15 +226,17 @@ pub struct ScanToDamage {
     pub clean_stats: CleanStats,
     /// Samples of the nominal in its own frame Fn, with normals.
     pub nominal_samples: PointCloud,
-    /// The final alignment (second pass, damage excluded).
+    /// The final alignment (fine ICP on every scan point, damage excluded).
     pub alignment: Alignment,
-    /// The first, damage-inclusive alignment.
+    /// The first, damage-inclusive alignment: the global search, refined on
+    /// the medium-voxel scan.
     pub first_alignment: Alignment,
     pub damage: Damage,
     pub scan_spacing_mm: f64,
 }
 
-/// Runs clean → sample → align → extract → realign → extract.
+/// Runs clean → (sample ‖ global alignment) → extract → fine alignment
+/// without the damage → extract.
 pub fn scan_to_damage(
     nominal: &TriMesh,
     raw_scan: &PointCloud,
@@ -248,17 +253,43 @@ pub fn scan_to_damage(
     if area.is_nan() || area <= 0.0 {
         return Err(PipelineError::EmptyNominal);
     }
-    let nominal_samples = sample_with_spacing(
-        nominal,
-        spacing * config.sampling.spacing_factor,
-        config.sampling.max_points,
-        config.sampling.seed,
+    // Yuksel's elimination is one thread; the global search runs beside it
+    // on uniform samples of the nominal (point-to-plane needs the surface and
+    // its normals, not an even spread), one at the coarse voxel's density and
+    // one at the medium voxel's.
+    let guide = |voxel_mm: f64| {
+        let n = (area / (0.5 * voxel_mm).powi(2)).ceil() as usize;
+        sample_uniform(
+            nominal,
+            n.clamp(1, config.sampling.max_points.max(1)),
+            config.sampling.seed,
+        )
+    };
+    let (nominal_samples, first) = rayon::join(
+        || {
+            sample_with_spacing(
+                nominal,
+                spacing * config.sampling.spacing_factor,
+                config.sampling.max_points,
+                config.sampling.seed,
+            )
+        },
+        || {
+            registration::search(
+                &clean_scan.points,
+                &guide(config.align.coarse_voxel_mm),
+                &guide(config.align.medium_voxel_mm),
+                &config.align,
+            )
+        },
     );
+    let first = first?;
 
     let surface = damage::NominalSurface::new(nominal)?;
 
+    // The search above is the alignment's global part; what is left is the
+    // fine pass on every point, after the damage is known (Stage::Realign).
     on_stage(Stage::Align);
-    let first = registration::align(&clean_scan.points, &nominal_samples, &config.align)?;
 
     on_stage(Stage::Extract);
     let first_damage = damage::extract(

@@ -230,7 +230,7 @@ pub fn repair_config(
                 max_correspondence_mm: align.max_correspondence_mm,
                 tukey_scale_mm: align.tukey_scale_mm,
                 max_iterations: align.max_iterations,
-                ..IcpConfig::default()
+                ..AlignConfig::default().icp
             },
         },
         damage: DamageConfig {

@@ -4,9 +4,10 @@
 //! The part sits on the plate at any yaw, tilted up to ~10°, its base unseen
 //! and up to 15% of what is seen damaged. Hypotheses: every yaw step about
 //! the machine z axis (nominal base down) plus the four proper rotations that
-//! map the nominal's principal axes onto the scan's; each is refined by a
-//! short coarse ICP on a voxel-thinned scan, the best by trimmed residual and
-//! inlier share is refined coarse-to-fine. ICP moves the scan onto samples
+//! map the nominal's principal axes onto the scan's; each is scouted by a
+//! few iterations of coarse ICP on a voxel-thinned scan, the best few carried
+//! on, and the best of those by trimmed residual and inlier share is refined
+//! coarse-to-fine. ICP moves the scan onto samples
 //! of the nominal (whose normals are exact, from the CAD faces) and the
 //! result is inverted; the scan itself is never moved.
 
@@ -43,7 +44,14 @@ impl Default for AlignConfig {
             yaw_steps: 24,
             max_rms_mm: 0.6,
             min_inlier_fraction: 0.6,
-            icp: IcpConfig::default(),
+            // A micrometre per step is far below what the scan resolves
+            // (the placement bar is 30 µm); tighter, the steps only hover
+            // in the noise until max_iterations.
+            icp: IcpConfig {
+                translation_tolerance_mm: 1e-4,
+                rotation_tolerance_rad: 1e-6,
+                ..IcpConfig::default()
+            },
         }
     }
 }
@@ -185,23 +193,39 @@ fn score(result: &IcpResult) -> f64 {
     result.rms_mm / result.inlier_fraction.powi(2)
 }
 
-/// Places the nominal in the machine frame from scratch.
-pub fn align(
+/// Hypotheses scouted for this many coarse ICP iterations before the
+/// weaker ones are dropped.
+const SCOUT_ITERATIONS: usize = 6;
+/// Hypotheses refined to the end of the coarse stage.
+const KEEP_HYPOTHESES: usize = 4;
+
+/// The global step: the hypotheses, each scouted by a few iterations of
+/// coarse ICP on the voxel-thinned scan against `coarse_target` (the
+/// nominal's surface at about the coarse voxel's density), the
+/// [`KEEP_HYPOTHESES`] best by trimmed score carried to the end of the
+/// coarse stage, then the best of those refined on the medium-thinned scan
+/// against `medium_target`. Both targets are in Fn with unit normals; they
+/// need not be the final samples (uniform samples do, and cost nothing).
+/// Returns the medium-stage result, checked against the RMS and inlier
+/// limits.
+pub fn search(
     scan: &[Point3],
-    nominal: &PointCloud,
+    coarse_target: &PointCloud,
+    medium_target: &PointCloud,
     config: &AlignConfig,
 ) -> Result<Alignment, AlignError> {
     enough_points(scan.len())?;
-    let normals = nominal_normals(nominal)?;
-    let index = PointIndex::new(&nominal.points);
-    let target = Target {
-        points: &nominal.points,
-        normals,
-        index: &index,
+    let coarse_index = PointIndex::new(&coarse_target.points);
+    let coarse_target_view = Target {
+        points: &coarse_target.points,
+        normals: nominal_normals(coarse_target)?,
+        index: &coarse_index,
     };
     let scan_cloud = PointCloud::from_points(scan.to_vec());
-    let coarse = voxel_downsample(&scan_cloud, config.coarse_voxel_mm).points;
-    let medium = voxel_downsample(&scan_cloud, config.medium_voxel_mm).points;
+    let (coarse, medium) = rayon::join(
+        || voxel_downsample(&scan_cloud, config.coarse_voxel_mm).points,
+        || voxel_downsample(&scan_cloud, config.medium_voxel_mm).points,
+    );
 
     let coarse_icp = IcpConfig {
         max_correspondence_mm: 15.0,
@@ -212,28 +236,98 @@ pub fn align(
         rotation_tolerance_rad: 1e-5,
         ..config.icp
     };
-    let candidates = hypotheses(scan, nominal, config.yaw_steps);
+    let scout_icp = IcpConfig {
+        max_iterations: SCOUT_ITERATIONS,
+        ..coarse_icp
+    };
+    let candidates = hypotheses(scan, coarse_target, config.yaw_steps);
     let tried = candidates.len();
-    let best = candidates
+    let mut scouted: Vec<IcpResult> = candidates
         .into_par_iter()
-        .map(|start| icp_point_to_plane(&coarse, &target, start, &coarse_icp))
+        .map(|start| icp_point_to_plane(&coarse, &coarse_target_view, start, &scout_icp))
+        .collect();
+    scouted.sort_by(|a, b| score(a).total_cmp(&score(b)));
+    scouted.truncate(KEEP_HYPOTHESES);
+    let rest_icp = IcpConfig {
+        max_iterations: coarse_icp.max_iterations.saturating_sub(SCOUT_ITERATIONS),
+        ..coarse_icp
+    };
+    let best = scouted
+        .into_par_iter()
+        .map(|scout| {
+            if scout.converged {
+                return scout;
+            }
+            let mut r = icp_point_to_plane(
+                &coarse,
+                &coarse_target_view,
+                scout.target_from_source,
+                &rest_icp,
+            );
+            r.iterations += scout.iterations;
+            r
+        })
         .min_by(|a, b| score(a).total_cmp(&score(b)))
         .ok_or(AlignError::EmptyNominal)?;
 
+    let medium_index = PointIndex::new(&medium_target.points);
+    let medium_target_view = Target {
+        points: &medium_target.points,
+        normals: nominal_normals(medium_target)?,
+        index: &medium_index,
+    };
     let medium_icp = IcpConfig {
         max_correspondence_mm: 4.0,
         tukey_scale_mm: 2.0,
         min_scale_mm: 0.5,
         max_iterations: 30,
+        translation_tolerance_mm: 1e-3,
+        rotation_tolerance_rad: 1e-5,
         ..config.icp
     };
-    let mid = icp_point_to_plane(&medium, &target, best.target_from_source, &medium_icp);
-    let fine = icp_point_to_plane(scan, &target, mid.target_from_source, &config.icp);
-    finish(fine, best.iterations + mid.iterations, tried, config)
+    let mid = icp_point_to_plane(
+        &medium,
+        &medium_target_view,
+        best.target_from_source,
+        &medium_icp,
+    );
+    finish(mid, best.iterations, tried, config)
 }
 
+/// Places the nominal in the machine frame from scratch: [`search`] with the
+/// samples themselves as the medium target and their coarse-voxel thinning
+/// as the coarse one, then point-to-plane ICP on every scan point.
+pub fn align(
+    scan: &[Point3],
+    nominal: &PointCloud,
+    config: &AlignConfig,
+) -> Result<Alignment, AlignError> {
+    enough_points(scan.len())?;
+    let normals = nominal_normals(nominal)?;
+    let coarse_target = voxel_downsample(nominal, config.coarse_voxel_mm / 2.0);
+    let global = search(scan, &coarse_target, nominal, config)?;
+    let index = PointIndex::new(&nominal.points);
+    let target = Target {
+        points: &nominal.points,
+        normals,
+        index: &index,
+    };
+    let fine = icp_point_to_plane(
+        scan,
+        &target,
+        global.machine_from_nominal.inverse(),
+        &config.icp,
+    );
+    finish(fine, global.iterations, global.hypotheses, config)
+}
+
+/// Every this-many-th point is used for the first pass of [`refine`].
+const SPARSE_STRIDE: usize = 4;
+
 /// Refines a known alignment using only the scan points flagged in `use_point`
-/// (the second pass, with the damaged points left out).
+/// (the second pass, with the damaged points left out): coarse to fine,
+/// first on every [`SPARSE_STRIDE`]th of them (tolerances ten times
+/// looser), then on all of them.
 pub fn refine(
     scan: &[Point3],
     use_point: &[bool],
@@ -255,8 +349,21 @@ pub fn refine(
         normals,
         index: &index,
     };
-    let fine = icp_point_to_plane(&kept, &target, machine_from_nominal.inverse(), &config.icp);
-    finish(fine, 0, 0, config)
+    let mut start = machine_from_nominal.inverse();
+    let mut iterations = 0;
+    let sparse: Vec<Point3> = kept.iter().step_by(SPARSE_STRIDE).copied().collect();
+    if sparse.len() >= MIN_POINTS {
+        let loose = IcpConfig {
+            translation_tolerance_mm: 10.0 * config.icp.translation_tolerance_mm,
+            rotation_tolerance_rad: 10.0 * config.icp.rotation_tolerance_rad,
+            ..config.icp
+        };
+        let first = icp_point_to_plane(&sparse, &target, start, &loose);
+        start = first.target_from_source;
+        iterations = first.iterations;
+    }
+    let fine = icp_point_to_plane(&kept, &target, start, &config.icp);
+    finish(fine, iterations, 0, config)
 }
 
 fn finish(

@@ -5,5 +5,5 @@ pub mod global;
 pub mod icp;
 pub mod merge;
 
-pub use global::{align, refine, AlignConfig, AlignError, Alignment};
+pub use global::{align, refine, search, AlignConfig, AlignError, Alignment};
 pub use icp::{icp_point_to_plane, IcpConfig, IcpResult, Target};
