@@ -7,6 +7,12 @@
 //! Transitions are serialised by one lock, so the state a transition starts
 //! from is the state in the database. A step's result carries the attempt
 //! that started it; a result from a cancelled attempt is dropped.
+//!
+//! An e-stop stops the hardware before it waits for anything (the lock, the
+//! database): it only bumps an in-memory e-stop count first. A step that was
+//! running when an e-stop came in ends `aborted` by the e-stop, whichever
+//! of the two reaches the lock first: the stopped program's failure (or a
+//! geometry result that arrives just after) is not the job's outcome.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -115,6 +121,9 @@ pub enum Script {
     Fail(String),
     /// Wait until [`ScriptedExecutor::release`] is called for the step, then succeed.
     Block,
+    /// Wait until the hardware is told to stop, then fail at once with this
+    /// reason: what a program does when the cell's e-stop cuts it off.
+    FailWhenStopped(String),
 }
 
 /// An executor for tests and dry runs: each step does what its script says.
@@ -124,6 +133,9 @@ pub struct ScriptedExecutor {
     gates: std::sync::Mutex<HashMap<Step, Arc<Semaphore>>>,
     calls: std::sync::Mutex<Vec<Step>>,
     hardware_stops: AtomicU64,
+    /// The stop count, for steps that wait for a stop.
+    stopped: tokio::sync::watch::Sender<u64>,
+    last_stop_at: std::sync::Mutex<Option<std::time::Instant>>,
 }
 
 impl ScriptedExecutor {
@@ -154,6 +166,11 @@ impl ScriptedExecutor {
         self.hardware_stops.load(Ordering::SeqCst)
     }
 
+    /// When the hardware was last told to stop.
+    pub fn last_stop_at(&self) -> Option<std::time::Instant> {
+        self.last_stop_at.lock().ok().and_then(|t| *t)
+    }
+
     fn gate(&self, step: Step) -> Arc<Semaphore> {
         match self.gates.lock() {
             Ok(mut gates) => gates
@@ -181,10 +198,16 @@ impl StepExecutor for ScriptedExecutor {
             Err(_) => 0,
         };
         let gate = self.gate(ctx.step);
+        // Subscribed now: a stop after this call wakes the step.
+        let mut stops = self.stopped.subscribe();
         Box::pin(async move {
             ctx.progress("started", 0.0);
             match script {
                 Script::Fail(reason) => return Err(StepError(reason)),
+                Script::FailWhenStopped(reason) => {
+                    let _ = stops.changed().await;
+                    return Err(StepError(reason));
+                }
                 Script::Block => {
                     let permit = gate
                         .acquire()
@@ -207,7 +230,11 @@ impl StepExecutor for ScriptedExecutor {
     }
 
     fn stop_hardware(&self) -> BoxFuture<'static, ()> {
-        self.hardware_stops.fetch_add(1, Ordering::SeqCst);
+        if let Ok(mut t) = self.last_stop_at.lock() {
+            *t = Some(std::time::Instant::now());
+        }
+        let n = self.hardware_stops.fetch_add(1, Ordering::SeqCst) + 1;
+        self.stopped.send_replace(n);
         Box::pin(async {})
     }
 }
@@ -233,6 +260,21 @@ impl StepExecutor for NotBuiltExecutor {
 struct Running {
     attempt: u64,
     task: tokio::task::AbortHandle,
+    /// [`EStops::count`] when the step started: a larger count now means an
+    /// e-stop came in while it ran.
+    estops_at_start: u64,
+}
+
+/// E-stops so far; kept apart from the transition lock so that an e-stop
+/// never waits for a transition being written before the hardware stops.
+#[derive(Default)]
+struct EStops {
+    count: u64,
+    /// Who pressed the latest one.
+    last_by: String,
+    /// Jobs whose step ended after an e-stop and were aborted for it before
+    /// the e-stop itself got to them: (the e-stop's count, job id).
+    aborted_by_finish: Vec<(u64, i64)>,
 }
 
 struct Inner {
@@ -243,6 +285,7 @@ struct Inner {
     /// Held while a transition is decided, written and its actions started.
     apply: Mutex<HashMap<i64, Running>>,
     next_attempt: AtomicU64,
+    estops: std::sync::Mutex<EStops>,
 }
 
 /// Applies events to jobs. Cheap to clone.
@@ -253,6 +296,9 @@ pub struct Runner {
 
 /// Who did something, as written in `transitions.who`.
 pub const RUNNER: &str = "runner";
+
+/// `transitions.why` of an abort by the e-stop.
+pub const ESTOP_WHY: &str = "e-stop";
 
 impl Runner {
     pub fn new(
@@ -269,6 +315,7 @@ impl Runner {
                 events,
                 apply: Mutex::new(HashMap::new()),
                 next_attempt: AtomicU64::new(1),
+                estops: std::sync::Mutex::new(EStops::default()),
             }),
         }
     }
@@ -330,20 +377,65 @@ impl Runner {
         Ok(in_progress.len())
     }
 
-    /// E-stop: hardware stops first, then every running job is aborted.
+    /// E-stop: hardware stops first, then every running job is aborted by
+    /// `who` ("e-stop"). Nothing waits before the hardware stop but an
+    /// in-memory count: not the transition lock, not the database. A step
+    /// that ends meanwhile (typically the stopped program failing) is
+    /// recorded as this abort too, not as its own result (see
+    /// [`Runner::finish_step`]).
     pub async fn estop(&self, who: &str) -> Result<Vec<i64>, RunnerError> {
+        let this_estop = self.note_estop(who);
         self.inner.executor.stop_hardware().await;
         self.announce(CellEvent::EStop { by: who.to_owned() });
+        // Under the lock from the read on: a job that starts after the read
+        // cannot slip past the abort.
+        let mut running = self.inner.apply.lock().await;
         let jobs = self.inner.store.jobs_in(&["running"]).await?;
         let mut aborted = Vec::new();
         for job in jobs {
-            match self.apply(job.id, Event::Abort, who, "e-stop").await {
+            match self
+                .apply_locked(&mut running, job.id, Event::Abort, who, ESTOP_WHY)
+                .await
+            {
                 Ok(_) => aborted.push(job.id),
                 Err(RunnerError::Rejected(_)) => {} // finished meanwhile
                 Err(e) => return Err(e),
             }
         }
+        // Jobs whose step reached the lock first and recorded this abort.
+        if let Ok(mut e) = self.inner.estops.lock() {
+            e.aborted_by_finish.retain(|&(n, id)| {
+                if n == this_estop {
+                    aborted.push(id);
+                }
+                n > this_estop
+            });
+        }
+        aborted.sort_unstable();
         Ok(aborted)
+    }
+
+    /// Counts an e-stop by `who`; returns its number.
+    fn note_estop(&self, who: &str) -> u64 {
+        match self.inner.estops.lock() {
+            Ok(mut e) => {
+                e.count += 1;
+                who.clone_into(&mut e.last_by);
+                e.count
+            }
+            Err(_) => 0,
+        }
+    }
+
+    /// The latest e-stop (its number and who pressed it), if it came after
+    /// the e-stop count was `since`.
+    fn estop_since(&self, since: u64) -> Option<(u64, String)> {
+        let e = self.inner.estops.lock().ok()?;
+        (e.count > since).then(|| (e.count, e.last_by.clone()))
+    }
+
+    fn estop_count(&self) -> u64 {
+        self.inner.estops.lock().map(|e| e.count).unwrap_or(0)
     }
 
     /// Graceful stop: waits for the transition being written, cancels every
@@ -441,6 +533,9 @@ impl Runner {
             artifacts: self.inner.artifacts.clone(),
             events: self.inner.events.clone(),
         };
+        // Read before the step starts: an e-stop from here on is one the
+        // step ran into.
+        let estops_at_start = self.estop_count();
         let future = self.inner.executor.run(ctx);
         let runner = self.clone();
         let job_id = job.id;
@@ -457,6 +552,7 @@ impl Runner {
             Running {
                 attempt,
                 task: task.abort_handle(),
+                estops_at_start,
             },
         ) {
             old.task.abort();
@@ -511,20 +607,40 @@ impl Runner {
             Err(e) => Event::StepFailed { reason: e.0 },
         };
         let mut running = self.inner.apply.lock().await;
-        if running.get(&job_id).map(|r| r.attempt) != Some(attempt) {
+        let Some(started) = running
+            .get(&job_id)
+            .filter(|r| r.attempt == attempt)
+            .map(|r| r.estops_at_start)
+        else {
             tracing::info!(job_id, %s, attempt, "dropping the result of a cancelled step");
             return;
-        }
-        running.remove(&job_id);
-        let why = match &event {
-            Event::StepFailed { reason } => reason.clone(),
-            _ => format!("step {s} succeeded"),
         };
-        if let Err(e) = self
-            .apply_locked(&mut running, job_id, event, RUNNER, &why)
+        running.remove(&job_id);
+        let estop = self.estop_since(started);
+        let (event, who, why) = match (&estop, event) {
+            // The e-stop's abort is the outcome, even though this result
+            // reached the lock before the e-stop did.
+            (Some((_, by)), outcome) => {
+                tracing::info!(job_id, %s, attempt, by = %by, result = outcome.name(),
+                    "the step ended after an e-stop; recording the e-stop's abort");
+                (Event::Abort, by.clone(), ESTOP_WHY.to_owned())
+            }
+            (None, Event::StepFailed { reason }) => {
+                let why = reason.clone();
+                (Event::StepFailed { reason }, RUNNER.to_owned(), why)
+            }
+            (None, event) => (event, RUNNER.to_owned(), format!("step {s} succeeded")),
+        };
+        match self
+            .apply_locked(&mut running, job_id, event, &who, &why)
             .await
         {
-            tracing::error!(job_id, %s, "cannot record the step's result: {e}");
+            Ok(_) => {
+                if let (Some((n, _)), Ok(mut e)) = (estop, self.inner.estops.lock()) {
+                    e.aborted_by_finish.push((n, job_id));
+                }
+            }
+            Err(e) => tracing::error!(job_id, %s, "cannot record the step's result: {e}"),
         }
     }
 }
@@ -535,5 +651,168 @@ fn event_details(event: &Event) -> (serde_json::Value, &[crate::jobs::state::Art
         Event::StepFailed { reason } => (serde_json::json!({ "reason": reason }), &[]),
         Event::Approve { by } => (serde_json::json!({ "approved_by": by }), &[]),
         _ => (serde_json::json!({}), &[]),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::{Duration, Instant};
+
+    use super::*;
+    use crate::jobs::state::State;
+
+    async fn runner_with(dir: &std::path::Path, executor: Arc<ScriptedExecutor>) -> Runner {
+        let store = Store::open("", dir).await.unwrap();
+        let artifacts = ArtifactStore::open(dir).unwrap();
+        Runner::new(store, artifacts, executor, broadcast::channel(64).0)
+    }
+
+    async fn new_job(runner: &Runner) -> i64 {
+        let nominal = runner
+            .artifacts()
+            .put_async(
+                "nominal".into(),
+                "nominal.stl".into(),
+                b"solid t\n".to_vec(),
+            )
+            .await
+            .unwrap();
+        let (job, _) = runner
+            .store()
+            .create_job("j", &serde_json::json!({}), "test", &nominal)
+            .await
+            .unwrap();
+        job.id
+    }
+
+    async fn state_of(runner: &Runner, id: i64) -> State {
+        runner.store().job(id).await.unwrap().unwrap().state
+    }
+
+    async fn wait_for(runner: &Runner, id: i64, want: State) {
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while state_of(runner, id).await != want {
+            assert!(Instant::now() < deadline, "job {id} never reached {want}");
+            tokio::time::sleep(Duration::from_millis(2)).await;
+        }
+    }
+
+    /// The race of issue 6: the cell's e-stop makes the running program
+    /// fail at once, and that failure used to reach the transition lock
+    /// before the e-stop's abort (`failed:machine`). Many rounds, on a
+    /// multi-threaded runtime, so that both orders come up.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn an_estop_mid_program_always_ends_the_job_aborted_by_the_estop() {
+        let dir = tempfile::tempdir().unwrap();
+        let executor = Arc::new(ScriptedExecutor::new());
+        executor.script(
+            Step::Machine,
+            Script::FailWhenStopped("machine: running mill.nc: the e-stop stopped motion".into()),
+        );
+        let runner = runner_with(dir.path(), executor.clone()).await;
+        let rounds = 30;
+        for round in 0..rounds {
+            let id = new_job(&runner).await;
+            runner.apply(id, Event::Start, "op", "go").await.unwrap();
+            wait_for(&runner, id, State::AwaitingApproval(Step::Machine)).await;
+            runner
+                .apply(id, Event::Approve { by: "op".into() }, "op", "ok")
+                .await
+                .unwrap();
+            assert_eq!(state_of(&runner, id).await, State::Running(Step::Machine));
+            // Alternate between pressing at once and letting the step settle.
+            if round % 2 == 1 {
+                tokio::time::sleep(Duration::from_millis(1)).await;
+            }
+            let aborted = runner.estop("token:line-lead").await.unwrap();
+            // Let a late step result land, if one is coming.
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            assert_eq!(
+                state_of(&runner, id).await,
+                State::Aborted,
+                "round {round}: {:#?}",
+                runner.store().transitions(id).await.unwrap()
+            );
+            let transitions = runner.store().transitions(id).await.unwrap();
+            let last = transitions.last().unwrap();
+            assert_eq!(
+                (last.event.as_str(), last.who.as_str(), last.why.as_str()),
+                ("abort", "token:line-lead", ESTOP_WHY),
+                "round {round}"
+            );
+            assert!(
+                transitions.iter().all(|t| t.event != "step_failed"),
+                "round {round}: the stopped program's failure is not recorded: {transitions:#?}"
+            );
+            assert_eq!(
+                aborted,
+                [id],
+                "round {round}: the e-stop reports the job it aborted"
+            );
+            assert!(runner.running_jobs().await.is_empty());
+        }
+    }
+
+    /// The hardware stop does not wait for the transition lock (a
+    /// transition being written, a slow database): the test holds the lock
+    /// and the hardware still stops; the abort follows once it is free.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_estop_stops_the_hardware_without_waiting_for_the_database() {
+        let dir = tempfile::tempdir().unwrap();
+        let executor = Arc::new(ScriptedExecutor::new());
+        executor.script(Step::Scan, Script::FailWhenStopped("scan stopped".into()));
+        let runner = runner_with(dir.path(), executor.clone()).await;
+        let id = new_job(&runner).await;
+        runner.apply(id, Event::Start, "op", "go").await.unwrap();
+        let stops_before = executor.hardware_stops();
+
+        let held = runner.inner.apply.lock().await;
+        let waited = Instant::now();
+        let estop = tokio::spawn({
+            let runner = runner.clone();
+            async move {
+                let pressed = Instant::now();
+                (pressed, runner.estop("viewer").await)
+            }
+        });
+        while executor.hardware_stops() == stops_before {
+            assert!(
+                waited.elapsed() < Duration::from_secs(5),
+                "the hardware did not stop while a transition held the lock"
+            );
+            tokio::task::yield_now().await;
+        }
+        // The first stop (the abort's own stop comes once the lock is free).
+        let stopped = executor.last_stop_at().unwrap();
+        assert_eq!(state_of(&runner, id).await, State::Running(Step::Scan));
+        drop(held);
+        let (pressed, aborted) = estop.await.unwrap();
+        assert_eq!(aborted.unwrap(), [id]);
+        assert_eq!(state_of(&runner, id).await, State::Aborted);
+        eprintln!(
+            "e-stop to hardware stop: {:.1} µs with the transition lock held",
+            stopped.saturating_duration_since(pressed).as_secs_f64() * 1e6
+        );
+    }
+
+    /// A failure that has nothing to do with an e-stop is still recorded as
+    /// the step's failure.
+    #[tokio::test]
+    async fn a_step_failure_without_an_estop_is_recorded_as_a_failure() {
+        let dir = tempfile::tempdir().unwrap();
+        let executor = Arc::new(ScriptedExecutor::new());
+        executor.script(Step::Align, Script::Fail("no convergence".into()));
+        let runner = runner_with(dir.path(), executor.clone()).await;
+        // An e-stop before the job starts is not one its steps ran into.
+        runner.estop("earlier").await.unwrap();
+        let id = new_job(&runner).await;
+        runner.apply(id, Event::Start, "op", "go").await.unwrap();
+        wait_for(&runner, id, State::Failed(Step::Align)).await;
+        let transitions = runner.store().transitions(id).await.unwrap();
+        let last = transitions.last().unwrap();
+        assert_eq!(
+            (last.event.as_str(), last.who.as_str(), last.why.as_str()),
+            ("step_failed", RUNNER, "no convergence")
+        );
     }
 }
