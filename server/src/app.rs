@@ -119,6 +119,7 @@ impl Application {
             cors_origins: Arc::new(settings.server.cors_origins.clone()),
             plant,
             cell: cell.clone(),
+            settings: Arc::new(settings.clone()),
         };
         if let Some(cell) = &cell {
             tokio::spawn(crate::hardware::publish::publish_status(

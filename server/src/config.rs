@@ -4,10 +4,10 @@
 
 use std::path::{Path, PathBuf};
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// The whole configuration of one cell.
-#[derive(Debug, Clone, PartialEq, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct Settings {
     /// File readers and writers.
@@ -57,7 +57,7 @@ impl Settings {
 }
 
 /// `[server]`: the daemon (`mendcell serve`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ServerSettings {
     /// Address and port to listen on (`--bind` overrides it).
@@ -83,7 +83,7 @@ impl Default for ServerSettings {
 }
 
 /// `[database]`: storage.
-#[derive(Debug, Clone, PartialEq, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct DatabaseSettings {
     /// Empty: SQLite in `<data_dir>/mendcell.db`. Otherwise a PostgreSQL URL,
@@ -92,7 +92,7 @@ pub struct DatabaseSettings {
 }
 
 /// `[io]`: how files are read.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IoSettings {
     /// STL corners closer than this (mm) become one vertex when a triangle

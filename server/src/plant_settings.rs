@@ -5,12 +5,12 @@
 use std::path::Path;
 
 use ipnet::IpNet;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::config::ConfigError;
 
 /// `[mtconnect]`: the MTConnect agent served at `/mtconnect`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MtconnectSettings {
     /// Observations kept in the ring buffer (MTConnect Part 1 §8.3: the
@@ -38,7 +38,7 @@ impl Default for MtconnectSettings {
 }
 
 /// `[webhooks]`: how job events are delivered to MES webhooks.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct WebhookSettings {
     /// Attempts per delivery, the first one included.
@@ -63,7 +63,7 @@ impl Default for WebhookSettings {
 }
 
 /// `[metrics]`: who may read `/metrics` and `/mtconnect/*` without a token.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MetricsSettings {
     /// Networks (CIDR) whose clients read without a token; everyone else
@@ -83,7 +83,7 @@ impl Default for MetricsSettings {
 }
 
 /// `[fleet]`: this cell among others sharing one PostgreSQL database.
-#[derive(Debug, Clone, PartialEq, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct FleetSettings {
     /// This cell's id, unique in the plant; every job and artifact row

@@ -3,7 +3,7 @@
 //! the geometry crate's (one source of truth); these types add serde and the
 //! unit-suffixed names used at the boundary.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use mend_geometry::cloud::filter::WorkVolume;
 use mend_geometry::damage::DamageConfig;
@@ -14,7 +14,7 @@ use mend_geometry::registration::merge::MergeConfig;
 use mend_geometry::registration::{AlignConfig, IcpConfig};
 
 /// `[table]`: rotary-table calibration (thesis §3.2.2), F0 at home, mm.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TableSettings {
     pub t_alpha_mm: [f64; 3],
@@ -47,7 +47,7 @@ impl TableSettings {
 }
 
 /// `[merge]`: combining raw views.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MergeSettings {
     pub refine: bool,
@@ -78,7 +78,7 @@ impl MergeSettings {
 }
 
 /// `[clean]`: cropping and filtering the merged scan.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CleanSettings {
     pub min_z_mm: f64,
@@ -108,7 +108,7 @@ impl Default for CleanSettings {
 }
 
 /// `[sampling]`: the nominal's surface samples.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SamplingSettings {
     pub spacing_factor: f64,
@@ -128,7 +128,7 @@ impl Default for SamplingSettings {
 }
 
 /// `[align]`: placing the nominal on the scan.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AlignSettings {
     pub coarse_voxel_mm: f64,
@@ -158,7 +158,7 @@ impl Default for AlignSettings {
 }
 
 /// `[damage]`: classification of the missing material (thesis §3.5).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DamageSettings {
     pub depth_threshold_mm: f64,

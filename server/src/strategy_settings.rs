@@ -2,13 +2,13 @@
 //! table limits. Defaults are the geometry crate's `StrategyConfig` (one
 //! source of truth); ranges are checked there, and its errors name the key.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use mend_geometry::strategy::{StrategyConfig, ToolConfig};
 
 use crate::scan_settings::TableSettings;
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct StrategySettings {
     pub mill_diameter_mm: f64,

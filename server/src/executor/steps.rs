@@ -15,7 +15,7 @@ use mend_geometry::pipeline::{self, ScanToDamage, Stage};
 use mend_geometry::registration::merge::{merge_views, View};
 use mend_geometry::registration::Alignment;
 use mend_geometry::TriMesh;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::{CellOps, ProgramKind, SimHint};
@@ -25,7 +25,7 @@ use crate::scan_plan::{isometry_from_rows, rows_from_isometry, PlanView, ScanPla
 use crate::store::ArtifactRecord;
 
 /// `[job]`: how the daemon runs a repair job on the cell.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct JobSettings {
     /// Table angles (a yaw, b pitch; degrees) of the views every scan takes.

@@ -18,7 +18,7 @@ use futures_util::future::BoxFuture;
 use mend_geometry::math::{Isometry3, Point3, Vector3};
 use mend_geometry::synth::{self, DamageKind, DamagedPart, ScanScene};
 use mend_geometry::TriMesh;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use tokio::sync::{broadcast, mpsc, Mutex};
 
 use super::cell::{CapturedView, Cell, CellConfig, ProgramKind as CellProgramKind};
@@ -29,7 +29,7 @@ use crate::executor::{Calibration, CellOps, ProgramKind, SimHint};
 use crate::Settings;
 
 /// `[sim]`: the simulated world behind `kind = "sim"` devices.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimSettings {
     /// Damage the simulator gives a loaded part: cavity, abrasion,

@@ -47,6 +47,9 @@ pub struct AppState {
     /// The cell's devices, when the daemon runs one (`mendcell serve` does;
     /// API tests with a scripted executor do not).
     pub cell: Option<Arc<crate::hardware::runtime::CellRuntime>>,
+    /// The configuration the daemon started with (file, defaults and
+    /// command-line overrides), for `GET /api/v1/admin/config`.
+    pub settings: Arc<crate::config::Settings>,
 }
 
 /// Every route: method, path, handler. The router is built from this table
@@ -78,6 +81,12 @@ fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
         ),
         ("GET", "/api/v1/admin/users", get(admin::list_users)),
         ("POST", "/api/v1/admin/users", post(admin::create_user)),
+        ("GET", "/api/v1/admin/config", get(admin::get_config)),
+        (
+            "POST",
+            "/api/v1/admin/config/check",
+            post(admin::check_config),
+        ),
         ("GET", "/api/v1/jobs/{id}/report", get(report::job_report)),
         ("GET", "/api/v1/webhooks", get(webhooks::list_webhooks)),
         ("POST", "/api/v1/webhooks", post(webhooks::create_webhook)),

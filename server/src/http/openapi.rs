@@ -26,6 +26,8 @@ use super::{admin, auth, display, events, fleet, jobs, metrics, mtconnect, repor
         admin::delete_token,
         admin::list_users,
         admin::create_user,
+        admin::get_config,
+        admin::check_config,
         report::job_report,
         webhooks::create_webhook,
         webhooks::list_webhooks,

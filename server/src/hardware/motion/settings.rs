@@ -2,10 +2,10 @@
 //! and the machine's feed and acceleration limits (the host-side planner for
 //! KFLOP and the simulators use them).
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// Which motion controller drives the cell.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum MotionKind {
     /// The built-in simulator, speaking `sim_protocol` over a pty.
@@ -18,7 +18,7 @@ pub enum MotionKind {
 }
 
 /// Which wire protocol a driver or simulator speaks.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum Controller {
     #[default]
@@ -40,7 +40,7 @@ impl std::str::FromStr for Controller {
 }
 
 /// `[motion]` in config.toml; every key is documented there.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MotionSettings {
     pub kind: MotionKind,

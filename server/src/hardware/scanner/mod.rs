@@ -5,13 +5,13 @@
 pub mod client;
 pub mod sim;
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::hardware::ScanRequest;
 use mend_geometry::synth::scan::ScannerModel;
 
 /// `[scanner]` in config.toml.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ScannerSettings {
     /// `sim` (the daemon serves a simulated shim on a loopback port) or
@@ -40,7 +40,7 @@ pub struct ScannerSettings {
 }
 
 /// Which shim the daemon talks to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum ScannerKind {
     #[default]

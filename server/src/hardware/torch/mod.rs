@@ -7,12 +7,12 @@ pub mod bridge;
 pub mod protocol;
 pub mod sim;
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::hardware::HardwareError;
 
 /// `[torch]` in config.toml.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TorchSettings {
     /// `sim` (the Rust bridge simulator) or `serial` (the Arduino on `device`).
@@ -35,7 +35,7 @@ pub struct TorchSettings {
 }
 
 /// Which bridge the daemon talks to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum TorchKind {
     #[default]
