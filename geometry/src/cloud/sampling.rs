@@ -264,44 +264,119 @@ impl CellGrid {
     }
 }
 
-/// The heaviest remaining sample, found lazily: the heap holds one entry
+/// The heaviest remaining sample, found lazily: the queue holds one entry
 /// per live sample whose stored weight is never below its current weight
 /// (weights only drop). A popped entry that is out of date goes back with its
 /// current weight; one that is current is heavier than every stored, hence
 /// every current, weight: the true maximum. Dropping a weight is then O(1)
-/// instead of a sift through the heap per neighbour (the cache misses of an
+/// instead of a sift through a heap per neighbour (the cache misses of an
 /// indexed heap cost more than the grid saved). Ties go to the larger index,
 /// so the order of removals depends on nothing but the weights.
+///
+/// The queue is a radix heap (Ahuja et al. 1990): the maxima taken out never
+/// increase (the one taken was above every other weight, and weights only
+/// drop), so entries can sit in buckets by the highest bit in which they
+/// differ from the last one taken, and a pop costs a few pushes onto short
+/// vectors where a binary heap of every candidate sifted through ~20 levels
+/// of a table far larger than the cache.
 struct LazyMaxHeap {
-    heap: std::collections::BinaryHeap<(u64, u32)>,
+    queue: RadixHeap,
     key: Vec<u64>,
 }
 
 impl LazyMaxHeap {
     fn new(key: Vec<u64>) -> LazyMaxHeap {
-        let heap = key
-            .iter()
-            .enumerate()
-            .map(|(i, &k)| (k, i as u32))
-            .collect();
-        LazyMaxHeap { heap, key }
+        let mut queue = RadixHeap::new();
+        for (i, &k) in key.iter().enumerate() {
+            queue.push(RadixHeap::entry(k, i as u32));
+        }
+        LazyMaxHeap { queue, key }
     }
 
     fn pop(&mut self) -> Option<u32> {
         loop {
-            let (stored, i) = self.heap.pop()?;
+            let (stored, i) = RadixHeap::parts(self.queue.pop()?);
             let current = self.key[i as usize];
             if stored == current {
                 return Some(i);
             }
-            self.heap.push((current, i));
+            self.queue.push(RadixHeap::entry(current, i));
         }
     }
 
-    /// Lowers the weight of `i` (still in the heap) by `by`.
+    /// Lowers the weight of `i` (still in the queue) by `by`.
     fn decrease(&mut self, i: u32, by: u64) {
         let k = &mut self.key[i as usize];
         *k = k.saturating_sub(by);
+    }
+}
+
+/// A monotone min-queue of u128: every value pushed is at least the last
+/// one popped. Bucket b > 0 holds the values whose highest bit differing
+/// from `last` is bit b − 1; bucket 0 holds copies of `last`.
+struct RadixHeap {
+    last: u128,
+    buckets: Vec<Vec<u128>>,
+    len: usize,
+}
+
+impl RadixHeap {
+    fn new() -> RadixHeap {
+        RadixHeap {
+            last: 0,
+            buckets: vec![Vec::new(); 129],
+            len: 0,
+        }
+    }
+
+    /// (weight, index) as a value whose minimum is the heaviest weight, the
+    /// larger index first among equal weights.
+    fn entry(weight: u64, index: u32) -> u128 {
+        !((u128::from(weight) << 32) | u128::from(index))
+    }
+
+    fn parts(entry: u128) -> (u64, u32) {
+        let v = !entry;
+        ((v >> 32) as u64, v as u32)
+    }
+
+    fn bucket(&self, value: u128) -> usize {
+        (128 - (value ^ self.last).leading_zeros()) as usize
+    }
+
+    fn push(&mut self, value: u128) {
+        debug_assert!(
+            value >= self.last,
+            "radix heap: value below the last popped"
+        );
+        let b = self.bucket(value);
+        self.buckets[b].push(value);
+        self.len += 1;
+    }
+
+    fn pop(&mut self) -> Option<u128> {
+        if self.len == 0 {
+            return None;
+        }
+        if self.buckets[0].is_empty() {
+            // The lowest non-empty bucket holds the minimum; every value in
+            // it moves to a lower bucket once `last` is that minimum.
+            let b = self.buckets.iter().position(|v| !v.is_empty())?;
+            let moved = std::mem::take(&mut self.buckets[b]);
+            self.last = moved.iter().copied().min()?;
+            for &v in &moved {
+                let nb = self.bucket(v);
+                self.buckets[nb].push(v);
+            }
+            // Keep the allocation for the next time this bucket fills.
+            let mut moved = moved;
+            moved.clear();
+            if self.buckets[b].is_empty() {
+                self.buckets[b] = moved;
+            }
+        }
+        self.len -= 1;
+        self.buckets[0].pop()
     }
 }
 
