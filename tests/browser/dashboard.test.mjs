@@ -364,11 +364,9 @@ try {
     const s = await cellStatus(page);
     check(s.snapshot.estop === true || s.snapshot.motion.state !== 'running', 'the e-stop is latched');
     const d = await job(page, jobId);
-    // The e-stop stops motion first; the program then fails on the stopped
-    // controller, which can be recorded before the e-stop's abort: either
-    // way the job has stopped and waits for an operator (known race, see the
-    // closing note of 2026-12-14).
-    check(d.job.state === 'aborted' || d.job.state === 'failed:machine', `the milling job is ${d.job.state}, not stopped`);
+    // The runner records the stopped program's failure as the e-stop's
+    // abort, whichever reaches it first.
+    check(d.job.state === 'aborted', `the milling job is ${d.job.state}, not aborted by the e-stop`);
   }, ['position moves', 'e-stop']);
 
   await step('viewer role', async () => {
