@@ -96,7 +96,7 @@ fn help_explains_every_subcommand() {
     let expectations = [
         ("inspect", "watertight"),
         ("serve", "--bind"),
-        ("demo", "generated test part"),
+        ("demo", "bundled part"),
         ("repair", "--nominal"),
         ("merge", "--plan"),
         ("sim", "simulated cell"),
@@ -113,13 +113,17 @@ fn help_explains_every_subcommand() {
 }
 
 #[test]
-fn unbuilt_subcommands_say_so_and_fail() {
-    // `serve` (issue #6), `repair` and `merge` (issue #3) are built; `sim` is not.
-    let out = mendcell().arg("sim").output().unwrap();
-    assert_eq!(out.status.code(), Some(2));
+fn sim_names_the_address_it_cannot_listen_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = mendcell()
+        .args(["sim", "--scanner-bind", "not-an-address", "--dir"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1), "{out:?}");
     let stderr = String::from_utf8(out.stderr).unwrap();
     assert!(
-        stderr.contains("not available in this build yet"),
+        stderr.contains("cannot listen on --scanner-bind not-an-address"),
         "{stderr}"
     );
 }
@@ -129,7 +133,7 @@ fn demo_writes_and_reads_back_a_part() {
     let dir = tempfile::tempdir().unwrap();
     let out = mendcell()
         .current_dir(dir.path())
-        .args(["demo", "--out"])
+        .args(["demo", "--offline", "--out"])
         .arg(dir.path())
         .output()
         .unwrap();

@@ -7,6 +7,7 @@ pub mod gcode;
 pub mod inspect;
 pub mod repair;
 pub mod serve;
+pub mod sim;
 pub mod synth;
 pub mod toolpath;
 
@@ -60,19 +61,17 @@ pub enum Command {
         #[arg(long, value_name = "DIR")]
         data_dir: Option<PathBuf>,
     },
-    /// Show what this build can do on a bundled part, without hardware.
+    /// Run one repair job end to end on a bundled part: the daemon and the
+    /// simulated cell together, no hardware.
     ///
-    /// Today: writes a generated test part as STL and PLY and reads both back
-    /// through the strict readers; then simulates six scanner views of a
-    /// worn die on the table, merges them, aligns the nominal with no initial
-    /// guess and extracts the damage, printing what it found against the
-    /// truth. The full demo (daemon and simulated cell running one repair end
-    /// to end) arrives with the hardware simulator (issue #7).
-    Demo {
-        /// Where to write the demo files (default: a new temporary directory).
-        #[arg(long, value_name = "DIR")]
-        out: Option<PathBuf>,
-    },
+    /// Prints the dashboard URL, a login and an API token, resets the cell,
+    /// starts a job on a generated die with a cavity and follows it
+    /// (scan, align, extract, prepare, approval, machine, approval, print).
+    /// The operator approves on the dashboard; with --once the demo approves
+    /// itself, prints the job id and its report path and exits (status 1 with
+    /// the reason if the job did not reach `printed`). --offline: the older
+    /// tour without the daemon (file formats, scan to damage).
+    Demo(demo::DemoArgs),
     /// Run the repair pipeline offline on a nominal STL and a scan and write
     /// its outputs to a directory: scan_clean.ply, damage.ply (with a region
     /// id per point) and report.json (alignment, damage regions, timings).
@@ -144,9 +143,11 @@ pub enum Command {
     /// report.json fragment). Exit status 1 when an input is bad
     /// or the digital twin refuses the programs.
     Toolpath(toolpath::ToolpathArgs),
-    /// Start the simulated cell (motion controller, PTA bridge, scanner) as
-    /// one process the daemon can connect to. (Not in this build yet: issue #7.)
-    Sim,
+    /// Start the simulated cell as its own process: the KFLOP (or grbl)
+    /// simulator and the PTA bridge simulator on ptys, the scanner shim on a
+    /// loopback HTTP port. Prints the device paths and the config.toml keys
+    /// that point a daemon at them; runs until Ctrl-C or SIGTERM.
+    Sim(sim::SimArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -196,14 +197,6 @@ pub(crate) fn out_line(out: &mut dyn Write, line: &str) -> bool {
     writeln!(out, "{line}").is_ok()
 }
 
-fn not_built(what: &str, issue: u32) -> ExitCode {
-    eprintln!(
-        "mendcell {what}: not available in this build yet (tracked in issue #{issue}). \
-         What works now: `mendcell inspect FILE…` and `mendcell demo`."
-    );
-    ExitCode::from(2)
-}
-
 /// Parses the command line and runs it.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -224,13 +217,7 @@ pub fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         }
-        Command::Demo { out: dir } => match demo::run(dir.as_deref(), &settings, &mut out) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("mendcell demo: {e:#}");
-                ExitCode::FAILURE
-            }
-        },
+        Command::Demo(args) => report("demo", demo::run(&args, &settings, &mut out)),
         Command::Serve { bind, data_dir } => {
             report("serve", serve::serve(settings, bind, data_dir, &mut out))
         }
@@ -272,7 +259,7 @@ pub fn main() -> ExitCode {
             "merge",
             repair::run_merge(&plan, &path, refine, &settings, &mut out),
         ),
-        Command::Sim => not_built("sim", 7),
+        Command::Sim(args) => report("sim", sim::run(&settings, &args, &mut out)),
         Command::Bench { command } => report(
             "bench",
             bench::run(&command, &settings, cli.config.as_deref(), &mut out),

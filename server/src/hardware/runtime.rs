@@ -4,7 +4,13 @@
 //!
 //! With `kind = "sim"` every device is the simulator of its wire protocol:
 //! the motion controller on a pty, the PTA bridge on an in-memory link, the
-//! scanner shim on a loopback HTTP port. The simulated world is the part on
+//! scanner shim on a loopback HTTP port. The real-device kinds open the same
+//! drivers on real links: `[motion] kind = "kflop" | "grbl"` on `device`,
+//! `[torch] kind = "bridge"` on its serial `device`, `[scanner] kind =
+//! "http"` at `url` — which is also how the daemon is pointed at `mendcell
+//! sim`, the simulated cell as its own process (`[scanner] sim_world = true`
+//! then keeps that process's part in step with the job through the shim's
+//! `/sim/…` extension). The simulated world is the part on
 //! the table: the job's nominal with generated damage when a job loads it,
 //! the prepared part after milling, the repaired part after deposition —
 //! optionally distorted by the faults the thesis saw on its cell (an offset
@@ -12,6 +18,7 @@
 //! deviation reports have something real to catch.
 
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 use futures_util::future::BoxFuture;
@@ -19,10 +26,10 @@ use mend_geometry::math::{Isometry3, Point3, Vector3};
 use mend_geometry::synth::{self, DamageKind, DamagedPart, ScanScene};
 use mend_geometry::TriMesh;
 use serde::Deserialize;
-use tokio::sync::{broadcast, mpsc, Mutex};
+use tokio::sync::{broadcast, mpsc, watch, Mutex};
 
 use super::cell::{CapturedView, Cell, CellConfig, ProgramKind as CellProgramKind};
-use super::scanner::sim::SimPart;
+use super::scanner::sim::{SimPart, WorldControl};
 use super::{CellSnapshot, HardwareError, ProgramReport, RawView};
 use crate::events::CellEvent;
 use crate::executor::{Calibration, CellOps, ProgramKind, SimHint};
@@ -96,12 +103,35 @@ impl SimSettings {
 }
 
 /// The simulated world: the part the shim renders, and how programs
-/// distort what they make.
-struct SimWorld {
+/// distort what they make. The in-process simulator calls it directly;
+/// `mendcell sim` serves it to the daemon as the shim's `/sim/…` extension.
+pub struct LocalWorld {
     part: SimPart,
     settings: SimSettings,
-    /// Kept alive as long as the cell: the simulators and their tasks.
-    _keep: Vec<Box<dyn std::any::Any + Send + Sync>>,
+}
+
+/// The world of a simulator in another process (`mendcell sim`), kept in
+/// step through `PUT /sim/part` and `PUT /sim/result`, in the order the job
+/// reports them; a scan waits until every update before it was taken.
+struct RemoteWorld {
+    url: String,
+    updates: mpsc::UnboundedSender<(u64, RemoteUpdate)>,
+    sent: AtomicU64,
+    /// Sequence number of the last update the simulator answered.
+    done: watch::Receiver<u64>,
+    /// The first update the simulator refused since the last scan.
+    failed: Arc<std::sync::Mutex<Option<String>>>,
+    _worker: AbortOnDrop,
+}
+
+enum RemoteUpdate {
+    Part(TriMesh),
+    Result(TriMesh),
+}
+
+enum World {
+    Local(Arc<LocalWorld>),
+    Remote(RemoteWorld),
 }
 
 /// The running cell.
@@ -109,7 +139,9 @@ pub struct CellRuntime {
     cell: Arc<Cell>,
     views: Mutex<mpsc::UnboundedReceiver<CapturedView>>,
     calibration: Calibration,
-    sim: Option<SimWorld>,
+    world: Option<World>,
+    /// Kept alive as long as the cell: the simulators and their tasks.
+    _keep: Vec<Box<dyn std::any::Any + Send + Sync>>,
 }
 
 fn device_error(device: &'static str, detail: String) -> HardwareError {
@@ -118,7 +150,7 @@ fn device_error(device: &'static str, detail: String) -> HardwareError {
 
 /// A placeholder part for the simulator before any job loads one: the
 /// generated die of the synth cases.
-fn starting_scene() -> ScanScene {
+pub fn starting_scene() -> ScanScene {
     synth::default_scene(
         DamagedPart::new(synth::PartKind::Die.nominal(), Vec::new())
             .expect("the generated die is a closed mesh"),
@@ -135,8 +167,11 @@ impl CellRuntime {
         events: broadcast::Sender<CellEvent>,
         run_dir: &Path,
     ) -> Result<CellRuntime, HardwareError> {
+        use super::scanner::client::ShimClient;
+        use super::scanner::sim::{SimShim, SimShimState};
         use super::scanner::ScannerKind;
         use super::torch::TorchKind;
+        use std::time::Duration;
         settings.sim.check().map_err(|e| device_error("cell", e))?;
         let config = CellConfig::from_settings(settings).map_err(|(key, value, expected)| {
             device_error(
@@ -156,38 +191,88 @@ impl CellRuntime {
         if let Some(sim) = motion_setup.sim {
             keep.push(Box::new(sim));
         }
-        if settings.torch.kind != TorchKind::Sim || settings.scanner.kind != ScannerKind::Sim {
-            return Err(device_error(
-                "cell",
-                "torch.kind and scanner.kind other than \"sim\" need the serial bridge and shim \
-                 openers, which this build does not wire into the daemon yet; use kind = \"sim\""
-                    .into(),
-            ));
-        }
         let scene = starting_scene();
-        let calibration = Calibration {
-            machine_from_scanner: scene.machine_from_scanner,
-            table: scene.table,
-            version: "sim-default".into(),
+        let torch: Arc<dyn super::Torch> = match settings.torch.kind {
+            TorchKind::Sim => {
+                let (driver, bridge) = super::torch::start_sim(&settings.torch).await?;
+                keep.push(Box::new(bridge));
+                Arc::new(driver)
+            }
+            TorchKind::Bridge => {
+                let (driver, problem) = super::torch::open_bridge(&settings.torch).await?;
+                if let Some(e) = problem {
+                    tracing::warn!(
+                        "torch: {e}; the daemon keeps reopening {} and the cell stays latched until it answers",
+                        settings.torch.device
+                    );
+                }
+                Arc::new(driver)
+            }
         };
-        let devices = super::cell::start_sim_devices(settings, scene).await?;
-        let follow = devices.table.follow(motion.status());
-        let part = devices.part.clone();
-        let torch: Arc<dyn super::Torch> = Arc::new(devices.torch);
-        let scanner: Arc<dyn super::Scanner> = Arc::new(devices.scanner);
-        keep.push(Box::new(devices.bridge));
-        keep.push(Box::new(devices.shim));
-        keep.push(Box::new(AbortOnDrop(follow)));
+        let (scanner, world): (Arc<dyn super::Scanner>, Option<World>) = match settings.scanner.kind
+        {
+            ScannerKind::Sim => {
+                let state = SimShimState::from_settings(&settings.scanner, scene.clone());
+                let shim =
+                    SimShim::spawn(state)
+                        .await
+                        .map_err(|e| HardwareError::NotConnected {
+                            device: "scanner",
+                            detail: format!(
+                                "cannot start the simulated shim on a loopback port ({e})"
+                            ),
+                        })?;
+                let client = ShimClient::new(
+                    &shim.url(),
+                    Duration::from_millis(settings.scanner.health_interval_ms),
+                )?;
+                keep.push(Box::new(AbortOnDrop(
+                    shim.state.table.follow(motion.status()),
+                )));
+                let world = LocalWorld::new(shim.state.part.clone(), settings.sim.clone());
+                keep.push(Box::new(shim));
+                (Arc::new(client), Some(World::Local(Arc::new(world))))
+            }
+            ScannerKind::Http => {
+                let (client, problem) = super::scanner::open_http(&settings.scanner).await?;
+                if let Some(e) = problem {
+                    tracing::warn!("scanner: {e}; the daemon keeps polling its health");
+                }
+                let world = settings
+                    .scanner
+                    .sim_world
+                    .then(|| World::Remote(RemoteWorld::start(&settings.scanner.url)));
+                (Arc::new(client), world)
+            }
+        };
+        let calibration = if world.is_some() {
+            // The simulator (here or in `mendcell sim`, the same code) looks
+            // at the default scene: merge with the calibration it was built with.
+            Calibration {
+                machine_from_scanner: scene.machine_from_scanner,
+                table: scene.table,
+                version: "sim-default".into(),
+            }
+        } else {
+            // No stored scanner calibration yet (the §3.2.2 routines are
+            // not wired to the store): the table from [table], the scanner
+            // where the default cell has it. Recorded as such with every scan.
+            tracing::warn!(
+                "scanner: no stored calibration; merging with [table] and the default scanner pose (calibration version \"uncalibrated\")"
+            );
+            Calibration {
+                machine_from_scanner: scene.machine_from_scanner,
+                table: settings.table.kinematics(),
+                version: "uncalibrated".into(),
+            }
+        };
         let (cell, views) = Cell::new(motion, torch, scanner, config, events);
         Ok(CellRuntime {
             cell: Arc::new(cell),
             views: Mutex::new(views),
             calibration,
-            sim: Some(SimWorld {
-                part,
-                settings: settings.sim.clone(),
-                _keep: keep,
-            }),
+            world,
+            _keep: keep,
         })
     }
 
@@ -199,15 +284,29 @@ impl CellRuntime {
         self.cell.snapshot()
     }
 
+    /// Waits until a simulator in another process has taken every part
+    /// update reported before now; the error of one it refused.
+    async fn world_synced(&self) -> Result<(), HardwareError> {
+        let Some(World::Remote(remote)) = &self.world else {
+            return Ok(());
+        };
+        remote.synced().await
+    }
+}
+
+impl LocalWorld {
+    pub fn new(part: SimPart, settings: SimSettings) -> LocalWorld {
+        LocalWorld { part, settings }
+    }
+
     /// What a program leaves on a simulated table: `mesh_in_machine`
     /// distorted by the configured faults, in the part's own frame.
-    fn sim_set_result(&self, mesh_in_machine: &TriMesh) {
-        let Some(sim) = &self.sim else { return };
-        let scene = sim.part.scene();
+    pub fn set_result(&self, mesh_in_machine: &TriMesh) -> Result<(), String> {
+        let scene = self.part.scene();
         let nominal_from_machine = scene.machine_from_nominal.inverse();
         let centre = scene.table.yaw_axis_point;
-        let [sx, sy, sz] = sim.settings.axis_scale;
-        let offset = Vector3::from(sim.settings.tool_offset_mm);
+        let [sx, sy, sz] = self.settings.axis_scale;
+        let offset = Vector3::from(self.settings.tool_offset_mm);
         let mut mesh = mesh_in_machine.clone();
         for v in &mut mesh.vertices {
             let d = *v - centre;
@@ -218,33 +317,155 @@ impl CellRuntime {
             ) + offset;
             *v = nominal_from_machine * moved;
         }
-        if let Err(e) = sim.part.set_mesh(mesh) {
-            tracing::warn!(error = %e, "the simulator cannot show the part after the program");
-        }
+        self.part
+            .set_mesh(mesh)
+            .map_err(|e| format!("the simulator cannot show the part after the program: {e}"))
     }
 
-    /// Clamps a worn copy of `nominal` on the simulated table.
-    fn sim_load(&self, nominal: &TriMesh) {
-        let Some(sim) = &self.sim else { return };
-        let part = match worn_copy(nominal, &sim.settings) {
+    /// Clamps a worn copy of `nominal` on the simulated table (undamaged
+    /// when the damage cannot be placed on it). `Err` when even the
+    /// undamaged part cannot be shown (not a closed mesh).
+    pub fn load(&self, nominal: &TriMesh) -> Result<(), String> {
+        let part = match worn_copy(nominal, &self.settings) {
             Ok(p) => p,
             Err(e) => {
                 tracing::warn!(error = %e, "the simulator cannot damage this part; it shows it undamaged");
-                match DamagedPart::new(nominal.clone(), Vec::new()) {
-                    Ok(p) => p,
-                    Err(e) => {
-                        tracing::warn!(error = %e, "the simulator cannot show this part");
-                        return;
-                    }
-                }
+                DamagedPart::new(nominal.clone(), Vec::new())
+                    .map_err(|e| format!("the simulator cannot show this part: {e}"))?
             }
         };
-        let mut scene = ScanScene::clone(&sim.part.scene());
+        let mut scene = ScanScene::clone(&self.part.scene());
         scene.machine_from_nominal =
             synth::scan::part_pose_on_plate(&part, &scene.table, 20.0, 0.0, [3.0, -2.0]);
         scene.part = part;
-        sim.part.set_scene(scene);
+        self.part.set_scene(scene);
+        Ok(())
     }
+
+    /// The simulated part's true pose (F0 from its CAD frame).
+    pub fn machine_from_nominal(&self) -> Isometry3 {
+        self.part.scene().machine_from_nominal
+    }
+}
+
+impl WorldControl for LocalWorld {
+    fn load_nominal(&self, nominal: TriMesh) -> Result<(), String> {
+        self.load(&nominal)
+    }
+
+    fn show_result(&self, mesh_in_machine: TriMesh) -> Result<(), String> {
+        self.set_result(&mesh_in_machine)
+    }
+}
+
+/// How long the daemon waits for `mendcell sim` to take a part update.
+const REMOTE_UPDATE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(120);
+
+impl RemoteWorld {
+    fn start(url: &str) -> RemoteWorld {
+        let url = url.trim_end_matches('/').to_owned();
+        let (updates, mut rx) = mpsc::unbounded_channel::<(u64, RemoteUpdate)>();
+        let (done_tx, done) = watch::channel(0u64);
+        let failed: Arc<std::sync::Mutex<Option<String>>> = Arc::default();
+        let worker = {
+            let url = url.clone();
+            let failed = failed.clone();
+            tokio::spawn(async move {
+                let http = reqwest::Client::new();
+                while let Some((seq, update)) = rx.recv().await {
+                    if let Err(e) = put_update(&http, &url, update).await {
+                        tracing::warn!("simulated cell at {url}: {e}");
+                        failed
+                            .lock()
+                            .unwrap_or_else(|p| p.into_inner())
+                            .get_or_insert(e);
+                    }
+                    done_tx.send_replace(seq);
+                }
+            })
+        };
+        RemoteWorld {
+            url,
+            updates,
+            sent: AtomicU64::new(0),
+            done,
+            failed,
+            _worker: AbortOnDrop(worker),
+        }
+    }
+
+    fn send(&self, update: RemoteUpdate) {
+        let seq = self.sent.fetch_add(1, Ordering::SeqCst) + 1;
+        if self.updates.send((seq, update)).is_err() {
+            self.failed
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .get_or_insert_with(|| "the update worker stopped".into());
+        }
+    }
+
+    async fn synced(&self) -> Result<(), HardwareError> {
+        let target = self.sent.load(Ordering::SeqCst);
+        let mut done = self.done.clone();
+        let waited = tokio::time::timeout(REMOTE_UPDATE_TIMEOUT, done.wait_for(|d| *d >= target));
+        let problem = match waited.await {
+            Ok(Ok(_)) => self.failed.lock().unwrap_or_else(|p| p.into_inner()).take(),
+            Ok(Err(_)) => Some("the update worker stopped".into()),
+            Err(_) => Some(format!(
+                "no answer within {} s",
+                REMOTE_UPDATE_TIMEOUT.as_secs()
+            )),
+        };
+        match problem {
+            None => Ok(()),
+            Some(e) => Err(HardwareError::Device {
+                device: "scanner",
+                detail: format!(
+                    "the simulated cell at scanner.url = {} did not take the job's part ({e}); is it \
+                     `mendcell sim`, still running? (scanner.sim_world = true is only for its shim)",
+                    self.url
+                ),
+            }),
+        }
+    }
+}
+
+/// One `PUT /sim/part` or `PUT /sim/result` with the mesh as binary STL.
+async fn put_update(http: &reqwest::Client, url: &str, update: RemoteUpdate) -> Result<(), String> {
+    let (route, mesh) = match update {
+        RemoteUpdate::Part(m) => ("/sim/part", m),
+        RemoteUpdate::Result(m) => ("/sim/result", m),
+    };
+    let body = tokio::task::spawn_blocking(move || {
+        let mut bytes = Vec::new();
+        mend_geometry::io::write_stl(
+            &mut bytes,
+            &mesh,
+            mend_geometry::io::StlFormat::Binary,
+            "sim part",
+        )
+        .map(|()| bytes)
+        .map_err(|e| e.to_string())
+    })
+    .await
+    .map_err(|e| e.to_string())??;
+    let response = http
+        .put(format!("{url}{route}"))
+        .header(reqwest::header::CONTENT_TYPE, "model/stl")
+        .body(body)
+        .timeout(REMOTE_UPDATE_TIMEOUT)
+        .send()
+        .await
+        .map_err(|e| format!("PUT {route}: {e}"))?;
+    let status = response.status();
+    if status.is_success() {
+        return Ok(());
+    }
+    let text = response.text().await.unwrap_or_default();
+    Err(format!(
+        "PUT {route} answered {status}: {}",
+        text.chars().take(300).collect::<String>()
+    ))
 }
 
 /// `nominal` with the configured damage at the middle of its top.
@@ -290,6 +511,7 @@ impl CellOps for CellRuntime {
                 fmt_angle(a_deg),
                 fmt_angle(b_deg)
             );
+            self.world_synced().await?;
             let mut views = self.views.lock().await;
             while views.try_recv().is_ok() {}
             self.cell
@@ -337,23 +559,42 @@ impl CellOps for CellRuntime {
     }
 
     fn sim_hint(&self, hint: SimHint) {
-        match hint {
-            SimHint::PartLoaded { nominal } => self.sim_load(&nominal),
-            SimHint::Machined {
-                prepared_in_machine,
-            } => self.sim_set_result(&prepared_in_machine),
-            SimHint::Printed {
-                repaired_in_machine,
-            } => self.sim_set_result(&repaired_in_machine),
+        let Some(world) = &self.world else { return };
+        match world {
+            World::Local(local) => {
+                let result = match hint {
+                    SimHint::PartLoaded { nominal } => local.load(&nominal),
+                    SimHint::Machined {
+                        prepared_in_machine: mesh,
+                    }
+                    | SimHint::Printed {
+                        repaired_in_machine: mesh,
+                    } => local.set_result(&mesh),
+                };
+                if let Err(e) = result {
+                    tracing::warn!("{e}");
+                }
+            }
+            World::Remote(remote) => remote.send(match hint {
+                SimHint::PartLoaded { nominal } => RemoteUpdate::Part(nominal),
+                SimHint::Machined {
+                    prepared_in_machine: mesh,
+                }
+                | SimHint::Printed {
+                    repaired_in_machine: mesh,
+                } => RemoteUpdate::Result(mesh),
+            }),
         }
     }
 }
 
-/// For tests: the simulated part's true pose (F0 from its CAD frame).
+/// For tests: the simulated part's true pose (F0 from its CAD frame), when
+/// the simulator runs in this process.
 impl CellRuntime {
     pub fn sim_machine_from_nominal(&self) -> Option<Isometry3> {
-        self.sim
-            .as_ref()
-            .map(|s| s.part.scene().machine_from_nominal)
+        match &self.world {
+            Some(World::Local(local)) => Some(local.machine_from_nominal()),
+            _ => None,
+        }
     }
 }

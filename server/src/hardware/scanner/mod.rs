@@ -37,6 +37,11 @@ pub struct ScannerSettings {
     pub sim_rows: usize,
     /// Simulated shim: random seed of the first frame.
     pub sim_seed: u64,
+    /// `kind = "http"` only: the shim at `url` is `mendcell sim`'s simulated
+    /// shim, so the daemon tells it which part a job clamps and what each
+    /// program made of it (`PUT /sim/part`, `PUT /sim/result`), and merges
+    /// with the simulator's calibration. Never set it for a real PhoXi shim.
+    pub sim_world: bool,
 }
 
 /// Which shim the daemon talks to.
@@ -63,8 +68,41 @@ impl Default for ScannerSettings {
             sim_columns: model.columns,
             sim_rows: model.rows,
             sim_seed: 1,
+            sim_world: false,
         }
     }
+}
+
+/// The client of the shim at `[scanner] url` (`kind = "http"`).
+///
+/// The daemon starts whether or not the shim answers, as it does for the
+/// motion controller: the client polls `GET /health` every
+/// `health_interval_ms` and the status turns connected when the shim
+/// answers. Returns the client and, when the first health check failed,
+/// that error (which URL, what to check) for the log.
+pub async fn open_http(
+    settings: &ScannerSettings,
+) -> Result<
+    (client::ShimClient, Option<crate::hardware::HardwareError>),
+    crate::hardware::HardwareError,
+> {
+    let client = client::ShimClient::new(
+        &settings.url,
+        std::time::Duration::from_millis(settings.health_interval_ms),
+    )?;
+    let problem = match client.health().await {
+        Ok(h) if h.phoxi_control && h.connected => None,
+        Ok(h) => Some(crate::hardware::HardwareError::NotConnected {
+            device: "scanner",
+            detail: format!(
+                "the shim at scanner.url = {} answers but has no scanner (phoxi_control {}, \
+                 connected {}, device {:?}); check PhoXi Control and the scanner's power and network",
+                settings.url, h.phoxi_control, h.connected, h.device
+            ),
+        }),
+        Err(e) => Some(e),
+    };
+    Ok((client, problem))
 }
 
 impl ScannerSettings {

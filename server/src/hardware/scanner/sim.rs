@@ -29,17 +29,48 @@ use mend_geometry::TriMesh;
 /// Device name the simulated shim reports.
 pub const SIM_DEVICE: &str = "PhoXi-sim";
 
-/// The table's current angles (a yaw, b pitch), degrees.
-#[derive(Debug, Clone, Default)]
-pub struct SimTable(Arc<Mutex<(f64, f64)>>);
+/// Where the table's angles come from when something else owns the table.
+type AngleSource = Arc<dyn Fn() -> (f64, f64) + Send + Sync>;
+
+/// The table's current angles (a yaw, b pitch), degrees: set by hand,
+/// followed from a motion status, or read from the motion simulator itself
+/// at every frame ([`SimTable::reading`]).
+#[derive(Clone, Default)]
+pub struct SimTable {
+    angles: Arc<Mutex<(f64, f64)>>,
+    source: Option<AngleSource>,
+}
+
+impl std::fmt::Debug for SimTable {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SimTable")
+            .field("angles", &self.get())
+            .field("read_from_simulator", &self.source.is_some())
+            .finish()
+    }
+}
 
 impl SimTable {
+    /// A table whose angles are read from `source` (the motion simulator's
+    /// own position) whenever a frame is taken: `mendcell sim` owns the
+    /// simulated controller, so the shim sees exactly where it stopped, at
+    /// any time scale.
+    pub fn reading(source: impl Fn() -> (f64, f64) + Send + Sync + 'static) -> SimTable {
+        SimTable {
+            angles: Arc::default(),
+            source: Some(Arc::new(source)),
+        }
+    }
+
     pub fn set(&self, alpha_deg: f64, beta_deg: f64) {
-        *self.0.lock().unwrap_or_else(|e| e.into_inner()) = (alpha_deg, beta_deg);
+        *self.angles.lock().unwrap_or_else(|e| e.into_inner()) = (alpha_deg, beta_deg);
     }
 
     pub fn get(&self) -> (f64, f64) {
-        *self.0.lock().unwrap_or_else(|e| e.into_inner())
+        match &self.source {
+            Some(read) => read(),
+            None => *self.angles.lock().unwrap_or_else(|e| e.into_inner()),
+        }
     }
 
     /// Keeps the angles equal to A and B of a motion status until the
@@ -177,8 +208,25 @@ impl SimShim {
     /// Serves `state` on `127.0.0.1` at a free port.
     pub async fn spawn(state: SimShimState) -> std::io::Result<SimShim> {
         let listener = tokio::net::TcpListener::bind(("127.0.0.1", 0)).await?;
+        SimShim::serve(listener, router(state.clone()), state)
+    }
+
+    /// Serves `state` on `listener` with the shim's routes and `extra`
+    /// (the `/sim/…` extension of `mendcell sim`).
+    pub fn serve_with(
+        listener: tokio::net::TcpListener,
+        state: SimShimState,
+        extra: Router,
+    ) -> std::io::Result<SimShim> {
+        SimShim::serve(listener, router(state.clone()).merge(extra), state)
+    }
+
+    fn serve(
+        listener: tokio::net::TcpListener,
+        app: Router,
+        state: SimShimState,
+    ) -> std::io::Result<SimShim> {
         let addr = listener.local_addr()?;
-        let app = router(state.clone());
         let task = tokio::spawn(async move {
             if let Err(e) = axum::serve(listener, app).await {
                 tracing::error!("simulated scanner shim stopped: {e}");
@@ -194,6 +242,82 @@ impl SimShim {
     /// The base URL for [`super::client::ShimClient`].
     pub fn url(&self) -> String {
         format!("http://{}", self.addr)
+    }
+}
+
+/// What a separate simulator process does when the daemon reports the job's
+/// part and the programs' results (the `/sim/…` extension routes). The
+/// in-process simulator calls the same operations directly.
+pub trait WorldControl: Send + Sync + 'static {
+    /// The job's nominal, in its CAD frame: clamp a worn copy of it.
+    fn load_nominal(&self, nominal: TriMesh) -> Result<(), String>;
+    /// What a program left on the table, in F0 with the table at home.
+    fn show_result(&self, mesh_in_machine: TriMesh) -> Result<(), String>;
+}
+
+/// Largest mesh the extension routes accept, bytes (a binary STL of ~5
+/// million triangles).
+pub const MAX_SIM_MESH_BYTES: usize = 256 << 20;
+
+/// The simulator extension (not part of PROTOCOLS.md's shim; only
+/// `mendcell sim` serves it, and the daemon calls it only with
+/// `[scanner] sim_world = true`):
+/// - `PUT /sim/part`, body a binary or ASCII STL of the job's nominal in its
+///   CAD frame: the simulator clamps a worn copy (`[sim]` damage) on the plate.
+/// - `PUT /sim/result`, body an STL in F0 with the table at home: what the
+///   last program made (the prepared or the repaired part); the simulator
+///   shows it, distorted by the `[sim]` faults.
+///
+/// Both answer `204`, or `400 {"error": …}` for a body that is not a closed
+/// STL mesh.
+pub fn world_router(control: Arc<dyn WorldControl>) -> Router {
+    Router::new()
+        .route("/sim/part", axum::routing::put(put_part))
+        .route("/sim/result", axum::routing::put(put_result))
+        .layer(axum::extract::DefaultBodyLimit::max(MAX_SIM_MESH_BYTES))
+        .with_state(control)
+}
+
+fn mesh_body(body: &[u8], what: &str) -> Result<TriMesh, Response> {
+    // Bit-identical corners only: the daemon wrote this STL from one mesh.
+    mend_geometry::io::parse_stl(body, what, 0.0)
+        .map(|stl| stl.mesh)
+        .map_err(|e| error(StatusCode::BAD_REQUEST, &e.to_string(), None))
+}
+
+async fn put_part(
+    State(control): State<Arc<dyn WorldControl>>,
+    body: axum::body::Bytes,
+) -> Response {
+    let result = tokio::task::spawn_blocking(move || {
+        let mesh = mesh_body(&body, "PUT /sim/part")?;
+        control
+            .load_nominal(mesh)
+            .map_err(|e| error(StatusCode::BAD_REQUEST, &e, None))
+    })
+    .await;
+    world_reply(result)
+}
+
+async fn put_result(
+    State(control): State<Arc<dyn WorldControl>>,
+    body: axum::body::Bytes,
+) -> Response {
+    let result = tokio::task::spawn_blocking(move || {
+        let mesh = mesh_body(&body, "PUT /sim/result")?;
+        control
+            .show_result(mesh)
+            .map_err(|e| error(StatusCode::BAD_REQUEST, &e, None))
+    })
+    .await;
+    world_reply(result)
+}
+
+fn world_reply(result: Result<Result<(), Response>, tokio::task::JoinError>) -> Response {
+    match result {
+        Ok(Ok(())) => StatusCode::NO_CONTENT.into_response(),
+        Ok(Err(response)) => response,
+        Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, &e.to_string(), None),
     }
 }
 

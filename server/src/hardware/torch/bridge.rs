@@ -442,7 +442,18 @@ where
                     tracing::info!("torch bridge link reopened");
                     break r;
                 }
-                Err(e) => tracing::debug!("torch bridge link still down: {e}"),
+                Err(e) => {
+                    // The status says why it is still down (a wrong path, a
+                    // missing device), not only that it went down.
+                    let why = format!("the bridge link is down: {e}");
+                    inner.status.send_if_modified(|s| {
+                        let changed = s.connected || s.fault.as_deref() != Some(why.as_str());
+                        s.connected = false;
+                        s.fault = Some(why.clone());
+                        changed
+                    });
+                    tracing::debug!("torch bridge link still down: {e}");
+                }
             }
         };
     }

@@ -15,9 +15,12 @@ use crate::hardware::HardwareError;
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TorchSettings {
-    /// `sim` (the Rust bridge simulator) or `serial` (the Arduino on `device`).
+    /// `sim` (the Rust bridge simulator) or `bridge` (the Arduino on `device`;
+    /// `serial` is accepted as another name for it).
     pub kind: TorchKind,
-    /// Serial device of the bridge (a udev rule gives it a stable name).
+    /// Serial device of the bridge (a udev rule gives it a stable name, or
+    /// the pty `mendcell sim` prints), or `tcp:HOST:PORT` for a serial
+    /// server on the cell LAN.
     pub device: String,
     /// Serial speed; the firmware runs 115200 8N1.
     pub baud: u32,
@@ -40,7 +43,9 @@ pub struct TorchSettings {
 pub enum TorchKind {
     #[default]
     Sim,
-    Serial,
+    /// The bridge on a serial port (the Arduino, or `mendcell sim`'s pty).
+    #[serde(alias = "serial")]
+    Bridge,
 }
 
 impl Default for TorchSettings {
@@ -91,17 +96,131 @@ impl TorchSettings {
     }
 }
 
+fn config_error((key, value, expected): (&'static str, String, &'static str)) -> HardwareError {
+    HardwareError::Device {
+        device: "torch",
+        detail: format!("config {key} = {value}: expected {expected}"),
+    }
+}
+
+/// A link that failed to open: reads and writes fail with why, so the
+/// driver records the reason and starts reopening (a cable plugged in later
+/// is picked up, as the motion drivers do).
+struct UnopenedLink(String);
+
+impl tokio::io::AsyncRead for UnopenedLink {
+    fn poll_read(
+        self: std::pin::Pin<&mut Self>,
+        _: &mut std::task::Context<'_>,
+        _: &mut tokio::io::ReadBuf<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::task::Poll::Ready(Err(std::io::Error::other(self.0.clone())))
+    }
+}
+
+impl tokio::io::AsyncWrite for UnopenedLink {
+    fn poll_write(
+        self: std::pin::Pin<&mut Self>,
+        _: &mut std::task::Context<'_>,
+        _: &[u8],
+    ) -> std::task::Poll<std::io::Result<usize>> {
+        std::task::Poll::Ready(Err(std::io::Error::other(self.0.clone())))
+    }
+    fn poll_flush(
+        self: std::pin::Pin<&mut Self>,
+        _: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::task::Poll::Ready(Ok(()))
+    }
+    fn poll_shutdown(
+        self: std::pin::Pin<&mut Self>,
+        _: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::task::Poll::Ready(Ok(()))
+    }
+}
+
+/// The bridge driver on the serial port of `[torch]` (`kind = "bridge"`).
+///
+/// Like the motion drivers, the daemon starts whether or not the bridge is
+/// there: the link is reopened every [`bridge::REOPEN_INTERVAL`] after it
+/// fails or is lost, and [`crate::hardware::TorchStatus::fault`] says why it
+/// is down (which device, which path, what to check). A reopened bridge has
+/// rebooted, so the cell stays latched until an operator resets it (`HELLO`).
+///
+/// Returns the driver and, when the first open or the greeting failed, that
+/// error for the log. `Err` only for settings no bridge can run with.
+pub async fn open_bridge(
+    settings: &TorchSettings,
+) -> Result<(bridge::PtaBridge, Option<HardwareError>), HardwareError> {
+    use crate::hardware::transport::{BoxTransport, Endpoint};
+    use crate::hardware::Torch;
+    let tables = settings.tables().map_err(config_error)?;
+    let endpoint =
+        Endpoint::parse(&settings.device, settings.baud).map_err(|e| HardwareError::Device {
+            device: "torch",
+            detail: format!("torch.{e}"),
+        })?;
+    let device = settings.device.clone();
+    let endpoint = std::sync::Arc::new(endpoint);
+    let reopen: bridge::Reopen<BoxTransport> = Box::new(move || {
+        let endpoint = endpoint.clone();
+        let device = device.clone();
+        Box::pin(async move {
+            endpoint.open().await.map_err(|e| {
+                std::io::Error::new(
+                    e.kind(),
+                    format!(
+                        "cannot open the PTA bridge at torch.device = {device:?} ({e}); check that \
+                         the Arduino is plugged in and powered, that the path (udev rule \
+                         /dev/pta_bridge, or the pty `mendcell sim` printed) is right, and that \
+                         the daemon's user may open it"
+                    ),
+                )
+            })
+        })
+    });
+    let ack = std::time::Duration::from_millis(settings.ack_timeout_ms);
+    let (first, mut problem) = match reopen().await {
+        Ok(link) => (link, None),
+        Err(e) => {
+            let why = e.to_string();
+            let link: BoxTransport = Box::new(UnopenedLink(why.clone()));
+            (
+                link,
+                Some(HardwareError::NotConnected {
+                    device: "torch",
+                    detail: why,
+                }),
+            )
+        }
+    };
+    let opened = problem.is_none();
+    let bridge = bridge::PtaBridge::with_reopen(first, reopen, tables, ack);
+    if opened {
+        if let Err(e) = bridge.hello().await {
+            problem = Some(match e {
+                HardwareError::Timeout { timeout_ms, .. } => HardwareError::NotConnected {
+                    device: "torch",
+                    detail: format!(
+                        "{} opened, but the bridge did not answer HELLO within {timeout_ms} ms; \
+                         check that the PTA bridge firmware runs on it at torch.baud = {}",
+                        settings.device, settings.baud
+                    ),
+                },
+                other => other,
+            });
+        }
+    }
+    Ok((bridge, problem))
+}
+
 /// The simulated bridge (`kind = "sim"`) on an in-memory link and the driver
 /// greeting it: what the daemon and `mendcell demo` start.
 pub async fn start_sim(
     settings: &TorchSettings,
 ) -> Result<(bridge::PtaBridge, sim::BridgeSim), HardwareError> {
-    let tables = settings
-        .tables()
-        .map_err(|(key, value, expected)| HardwareError::Device {
-            device: "torch",
-            detail: format!("config {key} = {value}: expected {expected}"),
-        })?;
+    let tables = settings.tables().map_err(config_error)?;
     let (host, sim) = sim::BridgeSim::duplex();
     let ack = std::time::Duration::from_millis(settings.ack_timeout_ms);
     let bridge = bridge::PtaBridge::connect(host, tables, ack).await?;

@@ -1,0 +1,389 @@
+//! `mendcell sim` as its own process, with the daemon pointed at it exactly
+//! as at hardware: the KFLOP driver on the simulator's pty (`[motion] kind =
+//! "kflop"`), the PTA bridge driver on the bridge simulator's pty (`[torch]
+//! kind = "bridge"`), the shim client at the simulated shim's URL
+//! (`[scanner] kind = "http"`, `sim_world = true`).
+//!
+//! Killing the simulator mid-program is a pulled cable on every device at
+//! once: the daemon must latch the cell with the arc off and motion stopped
+//! within 300 ms (issue #7, "Faults"), fail the job with the reason, and
+//! reconnect when the simulator comes back on the same paths and port.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use mend_geometry::io::{self, StlFormat};
+use mendcell::auth::{new_secret, Role};
+use mendcell::Settings;
+use serde_json::Value;
+
+const SNIPPET_BEGIN: &str = "# --- config.toml for the daemon ---";
+const SNIPPET_END: &str = "# --- end ---";
+
+/// The simulator's own config: time-scaled motion, smaller frames.
+const SIM_CONFIG: &str =
+    "[motion]\ntime_scale = 400.0\n\n[scanner]\nsim_columns = 480\nsim_rows = 360\n";
+
+/// A running `mendcell sim`; killed when dropped.
+struct SimProcess {
+    child: Child,
+    /// The config.toml keys it printed.
+    snippet: String,
+}
+
+impl Drop for SimProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn spawn_sim(config: &Path, dir: &Path, scanner_bind: &str) -> SimProcess {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_mendcell"))
+        .arg("--config")
+        .arg(config)
+        .arg("sim")
+        .arg("--dir")
+        .arg(dir)
+        .args(["--scanner-bind", scanner_bind])
+        // A loaded 2-core CI box can hold the heartbeat back past 300 ms;
+        // the watchdog itself is tested in torch_cell.rs.
+        .args(["--bridge-watchdog-ms", "1500"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("start mendcell sim");
+    let stdout = child.stdout.take().expect("piped stdout");
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines() {
+            let Ok(line) = line else { return };
+            if tx.send(line).is_err() {
+                return;
+            }
+        }
+    });
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut snippet = String::new();
+    let mut inside = false;
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        let line = rx
+            .recv_timeout(left)
+            .expect("mendcell sim printed its config snippet within 60 s");
+        if line == SNIPPET_BEGIN {
+            inside = true;
+        } else if line == SNIPPET_END {
+            break;
+        } else if inside {
+            snippet.push_str(&line);
+            snippet.push('\n');
+        }
+    }
+    SimProcess { child, snippet }
+}
+
+/// The daemon's settings: the simulator's snippet plus fast test values.
+fn daemon_settings(snippet: &str, data_dir: &Path) -> Settings {
+    let mut table: toml::Table = snippet.parse().expect("the snippet is TOML");
+    let mut set = |section: &str, key: &str, value: toml::Value| {
+        table
+            .entry(section)
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .expect("a table")
+            .insert(key.to_owned(), value);
+    };
+    set("server", "bind", "127.0.0.1:0".into());
+    set(
+        "server",
+        "data_dir",
+        data_dir.to_string_lossy().into_owned().into(),
+    );
+    set("server", "max_upload_mb", 16.into());
+    set("torch", "pre_flow_s", 0.05.into());
+    set("torch", "post_flow_s", 0.05.into());
+    // Reconnect quickly after the simulator comes back.
+    set("motion", "reconnect_ms", 200.into());
+    set("scanner", "health_interval_ms", 200.into());
+    Settings::from_toml(&table.to_string(), Path::new("daemon.toml"))
+        .expect("the snippet and the test keys make a valid config")
+}
+
+struct Client {
+    base: String,
+    token: String,
+    http: reqwest::Client,
+}
+
+impl Client {
+    async fn get(&self, path: &str) -> Value {
+        self.http
+            .get(format!("{}{path}", self.base))
+            .bearer_auth(&self.token)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap()
+    }
+    async fn post(&self, path: &str) -> (u16, Value) {
+        let r = self
+            .http
+            .post(format!("{}{path}", self.base))
+            .bearer_auth(&self.token)
+            .send()
+            .await
+            .unwrap();
+        (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
+    }
+    async fn wait_status(&self, what: &str, limit: Duration, ok: impl Fn(&Value) -> bool) -> Value {
+        let deadline = Instant::now() + limit;
+        loop {
+            let status = self.get("/api/v1/cell/status").await;
+            if ok(&status["snapshot"]) {
+                return status;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "{what} not seen within {limit:?}: {status:#}"
+            );
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+    async fn start_job(&self) -> i64 {
+        let mut stl = Vec::new();
+        io::write_stl(
+            &mut stl,
+            &mend_geometry::synth::PartKind::Die.nominal(),
+            StlFormat::Binary,
+            "die",
+        )
+        .unwrap();
+        let form = reqwest::multipart::Form::new()
+            .part(
+                "nominal",
+                reqwest::multipart::Part::bytes(stl).file_name("die.stl"),
+            )
+            .text("parameters", "{}");
+        let created: Value = self
+            .http
+            .post(format!("{}/api/v1/jobs", self.base))
+            .bearer_auth(&self.token)
+            .multipart(form)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let id = created["job"]["id"].as_i64().expect("a job id");
+        let (code, body) = self.post(&format!("/api/v1/jobs/{id}/start")).await;
+        assert_eq!(code, 200, "{body}");
+        id
+    }
+}
+
+fn all_connected(s: &Value) -> bool {
+    s["motion"]["connected"] == true
+        && s["torch"]["connected"] == true
+        && s["scanner"]["connected"] == true
+}
+
+fn now_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as u64
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_daemon_runs_on_mendcell_sim_and_a_killed_simulator_latches_the_cell() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim_config = dir.path().join("sim.toml");
+    std::fs::write(&sim_config, SIM_CONFIG).unwrap();
+    let links = dir.path().join("links");
+    let sim = spawn_sim(&sim_config, &links, "127.0.0.1:0");
+    let settings = daemon_settings(&sim.snippet, &dir.path().join("data"));
+    assert_eq!(
+        settings.torch.device,
+        links.join("pta_bridge").to_string_lossy()
+    );
+    let scanner_url = settings.scanner.url.clone();
+
+    let app = mendcell::cli::serve::start_daemon(settings).await.unwrap();
+    let (token, hash) = new_secret().unwrap();
+    app.runner()
+        .store()
+        .add_token("test", Role::Operator.as_str(), &hash)
+        .await
+        .unwrap();
+    let c = Client {
+        base: format!("http://127.0.0.1:{}", app.port()),
+        token,
+        http: reqwest::Client::new(),
+    };
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(app.run_until_stopped(async {
+        let _ = stopped.await;
+    }));
+
+    // Every device of the other process answers through its real driver.
+    let status = c
+        .wait_status(
+            "all three devices connected",
+            Duration::from_secs(30),
+            all_connected,
+        )
+        .await;
+    assert_eq!(
+        status["hardware"], "hardware",
+        "no device is in-process: {status:#}"
+    );
+    assert_eq!(status["snapshot"]["scanner"]["device"], "PhoXi-sim");
+    let (code, body) = c.post("/api/v1/cell/reset").await;
+    assert_eq!(code, 200, "{body}");
+    assert_eq!(body["snapshot"]["estop"], false);
+
+    // Job 1: pull every cable at once while a scan program runs.
+    let first = c.start_job().await;
+    c.wait_status("a scan program running", Duration::from_secs(120), |s| {
+        s["program"].as_str().is_some()
+    })
+    .await;
+    let killed_ms = now_ms();
+    drop(sim);
+    let latched = c
+        .wait_status(
+            "the cell latched after the kill",
+            Duration::from_secs(10),
+            |s| s["estop"] == true && s["torch"]["connected"] == false,
+        )
+        .await;
+    let snap = &latched["snapshot"];
+    let reaction_ms = snap["time_ms"].as_u64().unwrap().saturating_sub(killed_ms);
+    eprintln!("sim killed: the daemon latched the cell {reaction_ms} ms later");
+    assert!(
+        reaction_ms <= 300,
+        "latched {reaction_ms} ms after the kill: {snap:#}"
+    );
+    assert_eq!(snap["torch"]["arc"], false, "{snap:#}");
+    assert!(
+        snap["torch"]["fault"]
+            .as_str()
+            .is_some_and(|f| !f.is_empty()),
+        "the torch says why it is down: {snap:#}"
+    );
+    let motion_down = c
+        .wait_status("motion stopped", Duration::from_secs(5), |s| {
+            s["motion"]["state"] != "running"
+        })
+        .await;
+    assert_eq!(
+        motion_down["snapshot"]["motion"]["connected"], false,
+        "{motion_down:#}"
+    );
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let job = loop {
+        let job = c.get(&format!("/api/v1/jobs/{first}")).await;
+        if job["job"]["state"]
+            .as_str()
+            .unwrap_or("")
+            .starts_with("failed")
+        {
+            break job;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "job {first} did not fail: {job:#}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(
+        job["job"]["state"], "failed:scan",
+        "{:#}",
+        job["transitions"]
+    );
+    let why = job["transitions"].as_array().unwrap().last().unwrap()["why"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    assert!(!why.is_empty(), "the failure has a reason");
+
+    // The simulator comes back on the same links and port: the daemon
+    // reconnects by itself, and an operator reset re-arms the cell.
+    let port = scanner_url.rsplit(':').next().unwrap();
+    let sim = spawn_sim(&sim_config, &links, &format!("127.0.0.1:{port}"));
+    c.wait_status(
+        "the devices reconnected",
+        Duration::from_secs(30),
+        all_connected,
+    )
+    .await;
+    let (code, body) = c.post("/api/v1/cell/reset").await;
+    assert_eq!(code, 200, "{body}");
+
+    // Job 2 scans the worn copy the simulator clamped from the job's own
+    // nominal (PUT /sim/part) at the angles its KFLOP simulator reached,
+    // and the daemon finds the one cavity in it.
+    let second = c.start_job().await;
+    let deadline = Instant::now() + Duration::from_secs(600);
+    let job = loop {
+        let job = c.get(&format!("/api/v1/jobs/{second}")).await;
+        let state = job["job"]["state"].as_str().unwrap_or("").to_owned();
+        assert!(
+            !["failed:scan", "failed:align", "failed:extract"].contains(&state.as_str()),
+            "{state}: {:#}",
+            job["transitions"]
+        );
+        if job["artifacts"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|a| a["kind"] == "report")
+        {
+            break job;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no damage report after 600 s; job is {state}"
+        );
+        tokio::time::sleep(Duration::from_millis(250)).await;
+    };
+    let artifact = |kind: &str| {
+        job["artifacts"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|a| a["kind"] == kind)
+            .map(|a| a["id"].as_i64().unwrap())
+            .max()
+            .unwrap()
+    };
+    let plan = c
+        .get(&format!(
+            "/api/v1/jobs/{second}/artifacts/{}",
+            artifact("scan_plan")
+        ))
+        .await;
+    assert_eq!(plan["calibration_version"], "sim-default", "{plan:#}");
+    let report = c
+        .get(&format!(
+            "/api/v1/jobs/{second}/artifacts/{}",
+            artifact("report")
+        ))
+        .await;
+    assert_eq!(
+        report["damage"]["regions"].as_array().unwrap().len(),
+        1,
+        "one cavity: {:#}",
+        report["damage"]
+    );
+    drop(sim);
+    let _ = stop.send(());
+    server.await.unwrap().unwrap();
+}
