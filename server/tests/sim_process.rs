@@ -387,3 +387,50 @@ async fn the_daemon_runs_on_mendcell_sim_and_a_killed_simulator_latches_the_cell
     let _ = stop.send(());
     server.await.unwrap().unwrap();
 }
+
+/// `mendcell demo --once` on fast simulated-cell settings: the job on the
+/// bundled die runs to `printed` with the gates approved by the demo, which
+/// prints the dashboard URL, a login, the job id and the report it wrote.
+#[test]
+#[ignore = "prepare: the digital twin refuses the programs on simulated-cell scans (known, open; see cell_job.rs)"]
+fn demo_once_runs_the_bundled_job_to_printed() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("fast.toml");
+    std::fs::write(
+        &config,
+        "[motion]\ntime_scale = 400.0\nlink_timeout_ms = 3000\n\n\
+         [torch]\npre_flow_s = 0.05\npost_flow_s = 0.05\n\n\
+         [toolpath.deposit]\ninterlayer_dwell_s = 0.5\n\n\
+         [scanner]\nsim_columns = 480\nsim_rows = 360\n",
+    )
+    .unwrap();
+    let out_dir = dir.path().join("demo");
+    let out = Command::new(env!("CARGO_BIN_EXE_mendcell"))
+        .arg("--config")
+        .arg(&config)
+        .args(["demo", "--once", "--bind", "127.0.0.1:0", "--out"])
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
+    assert!(stdout.contains("dashboard: http://127.0.0.1:"), "{stdout}");
+    assert!(stdout.contains("log in as demo / mc_"), "{stdout}");
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with("job ") && l.contains(" printed in "))
+        .unwrap_or_else(|| panic!("no 'job N printed' line: {stdout}"));
+    let id: i64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
+    let report_path = out_dir.join(format!("job-{id}-report.json"));
+    assert!(line.contains(&report_path.display().to_string()), "{line}");
+    let report: Value =
+        serde_json::from_slice(&std::fs::read(&report_path).unwrap()).expect("the report is JSON");
+    assert_eq!(report["job"]["id"], id, "{report:#}");
+    assert_eq!(report["job"]["state"], "printed", "{report:#}");
+    assert!(
+        !report["validation"].as_array().unwrap().is_empty(),
+        "the report has its validation table: {report:#}"
+    );
+    assert!(out_dir.join(format!("job-{id}-report.html")).is_file());
+}
