@@ -23,9 +23,12 @@ use serde_json::Value;
 const SNIPPET_BEGIN: &str = "# --- config.toml for the daemon ---";
 const SNIPPET_END: &str = "# --- end ---";
 
-/// The simulator's own config: time-scaled motion, smaller frames.
-const SIM_CONFIG: &str =
-    "[motion]\ntime_scale = 400.0\n\n[scanner]\nsim_columns = 480\nsim_rows = 360\n";
+/// The simulator's own config: time-scaled motion; frames (~0.6 mm
+/// sampling) and a cavity (5 mm) as in cell_job.rs, the smallest that still
+/// give the damage step a region.
+const SIM_CONFIG: &str = "[motion]\ntime_scale = 400.0\n\n\
+     [scanner]\nsim_columns = 960\nsim_rows = 720\n\n\
+     [sim]\ndamage_size_mm = 5.0\n";
 
 /// A running `mendcell sim`; killed when dropped.
 struct SimProcess {
@@ -49,9 +52,10 @@ fn spawn_sim(config: &Path, dir: &Path, scanner_bind: &str) -> SimProcess {
         .arg("--dir")
         .arg(dir)
         .args(["--scanner-bind", scanner_bind])
-        // A loaded 2-core CI box can hold the heartbeat back past 300 ms;
+        // A loaded 2-core CI box can hold the heartbeat back past 300 ms
+        // (the simulator shares the daemon's CPUs, unlike the firmware);
         // the watchdog itself is tested in torch_cell.rs.
-        .args(["--bridge-watchdog-ms", "1500"])
+        .args(["--bridge-watchdog-ms", "3000"])
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()
@@ -104,6 +108,10 @@ fn daemon_settings(snippet: &str, data_dir: &Path) -> Settings {
         data_dir.to_string_lossy().into_owned().into(),
     );
     set("server", "max_upload_mb", 16.into());
+    // As cell_job.rs: a loaded 2-core box can stall a reply past the
+    // defaults. Link loss is still seen at once (the pty closes).
+    set("motion", "link_timeout_ms", 3000.into());
+    set("torch", "ack_timeout_ms", 2000.into());
     set("torch", "pre_flow_s", 0.05.into());
     set("torch", "post_flow_s", 0.05.into());
     // Reconnect quickly after the simulator comes back.
@@ -392,16 +400,16 @@ async fn the_daemon_runs_on_mendcell_sim_and_a_killed_simulator_latches_the_cell
 /// bundled die runs to `printed` with the gates approved by the demo, which
 /// prints the dashboard URL, a login, the job id and the report it wrote.
 #[test]
-#[ignore = "prepare: the digital twin refuses the programs on simulated-cell scans (known, open; see cell_job.rs)"]
 fn demo_once_runs_the_bundled_job_to_printed() {
     let dir = tempfile::tempdir().unwrap();
     let config = dir.path().join("fast.toml");
     std::fs::write(
         &config,
         "[motion]\ntime_scale = 400.0\nlink_timeout_ms = 3000\n\n\
-         [torch]\npre_flow_s = 0.05\npost_flow_s = 0.05\n\n\
+         [torch]\nsim_watchdog_ms = 3000\nack_timeout_ms = 2000\npre_flow_s = 0.05\npost_flow_s = 0.05\n\n\
          [toolpath.deposit]\ninterlayer_dwell_s = 0.5\n\n\
-         [scanner]\nsim_columns = 480\nsim_rows = 360\n",
+         [scanner]\nsim_columns = 960\nsim_rows = 720\n\n\
+         [sim]\ndamage_size_mm = 5.0\n",
     )
     .unwrap();
     let out_dir = dir.path().join("demo");

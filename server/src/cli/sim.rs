@@ -27,7 +27,7 @@ use clap::Args;
 
 use crate::config::Settings;
 use crate::hardware::motion::settings::{Controller, MotionKind};
-use crate::hardware::motion::{grbl_sim, kflop_sim};
+use crate::hardware::motion::{grbl_sim, kflop_sim, SimController};
 use crate::hardware::runtime::{starting_scene, LocalWorld};
 use crate::hardware::scanner::sim::{world_router, SimShim, SimShimState, SimTable};
 use crate::hardware::torch::sim::BridgeSim;
@@ -45,9 +45,10 @@ pub struct SimArgs {
     /// restarts.
     #[arg(long, value_name = "ADDR:PORT", default_value = "127.0.0.1:0")]
     pub scanner_bind: String,
-    /// The simulated bridge's heartbeat watchdog, ms (the firmware's is 300).
-    #[arg(long, value_name = "MS", default_value_t = 300)]
-    pub bridge_watchdog_ms: u64,
+    /// The simulated bridge's heartbeat watchdog, ms. Default: [torch]
+    /// sim_watchdog_ms (300, the firmware's).
+    #[arg(long, value_name = "MS")]
+    pub bridge_watchdog_ms: Option<u64>,
 }
 
 /// The pty a simulated bridge serves: its master is the bridge's line, and
@@ -134,38 +135,25 @@ pub async fn start(settings: &Settings, args: &SimArgs, dir: &Path) -> anyhow::R
         MotionKind::Grbl => Controller::Grbl,
         MotionKind::Sim => settings.motion.sim_protocol,
     };
-    let (motion_link, angles): (PathBuf, SimTable) = match controller {
-        Controller::Kflop => {
-            let link = dir.join("kflop");
-            let sim = Arc::new(kflop_sim::start(&settings.motion, &link).with_context(|| {
-                format!("cannot start the KFLOP simulator at {}", link.display())
-            })?);
-            let read = sim.clone();
-            keep.push(Box::new(sim));
-            (
-                link,
-                SimTable::reading(move || {
-                    let p = read.position();
-                    (p.a, p.b)
-                }),
-            )
-        }
-        Controller::Grbl => {
-            let link = dir.join("grbl");
-            let sim = Arc::new(grbl_sim::start(&settings.motion, &link).with_context(|| {
-                format!("cannot start the grbl simulator at {}", link.display())
-            })?);
-            let read = sim.clone();
-            keep.push(Box::new(sim));
-            (
-                link,
-                SimTable::reading(move || {
-                    let p = read.position();
-                    (p.a, p.b)
-                }),
-            )
-        }
-    };
+    let motion_link = dir.join(match controller {
+        Controller::Kflop => "kflop",
+        Controller::Grbl => "grbl",
+    });
+    let motion = match controller {
+        Controller::Kflop => kflop_sim::start(&settings.motion, &motion_link).map(SimController::Kflop),
+        Controller::Grbl => grbl_sim::start(&settings.motion, &motion_link).map(SimController::Grbl),
+    }
+    .with_context(|| {
+        format!(
+            "cannot start the motion simulator at {}",
+            motion_link.display()
+        )
+    })?;
+    // The shim renders the table where this process's motion simulator has
+    // it at the moment of each frame.
+    let angles = SimTable::default();
+    angles.read_live(motion.table_reader());
+    keep.push(Box::new(motion));
 
     let bridge_link = dir.join("pta_bridge");
     let pty = SimPty::open().context("cannot open a pty for the PTA bridge simulator")?;
@@ -174,7 +162,11 @@ pub async fn start(settings: &Settings, args: &SimArgs, dir: &Path) -> anyhow::R
     keep.push(Box::new(LinkGuard(bridge_link.clone())));
     keep.push(Box::new(BridgeSim::spawn_with_watchdog(
         PtyLine(pty),
-        Duration::from_millis(args.bridge_watchdog_ms.max(1)),
+        Duration::from_millis(
+            args.bridge_watchdog_ms
+                .unwrap_or(settings.torch.sim_watchdog_ms)
+                .max(1),
+        ),
     )));
 
     let scene = starting_scene();

@@ -188,6 +188,7 @@ impl CellRuntime {
         let motion_setup = super::motion::from_settings(&settings.motion, run_dir)?;
         let motion = motion_setup.motion.clone();
         let mut keep: Vec<Box<dyn std::any::Any + Send + Sync>> = Vec::new();
+        let table_reader = motion_setup.sim.as_ref().map(|sim| sim.table_reader());
         if let Some(sim) = motion_setup.sim {
             keep.push(Box::new(sim));
         }
@@ -229,6 +230,10 @@ impl CellRuntime {
                 keep.push(Box::new(AbortOnDrop(
                     shim.state.table.follow(motion.status()),
                 )));
+                if let Some(read) = table_reader.clone() {
+                    // The simulator's own axes: the polled status lags them.
+                    shim.state.table.read_live(read);
+                }
                 let world = LocalWorld::new(shim.state.part.clone(), settings.sim.clone());
                 keep.push(Box::new(shim));
                 (Arc::new(client), Some(World::Local(Arc::new(world))))

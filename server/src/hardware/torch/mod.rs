@@ -35,6 +35,10 @@ pub struct TorchSettings {
     pub post_flow_s: f64,
     /// Every command must be acknowledged within this, ms.
     pub ack_timeout_ms: u64,
+    /// Watchdog of the simulated bridge (`kind = "sim"` only), ms. The
+    /// firmware's is 300 ms on its own clock; a simulator that shares a
+    /// loaded host's CPU with the daemon can be given slack here.
+    pub sim_watchdog_ms: u64,
 }
 
 /// Which bridge the daemon talks to.
@@ -60,6 +64,7 @@ impl Default for TorchSettings {
             pre_flow_s: 2.0,
             post_flow_s: 3.0,
             ack_timeout_ms: 150,
+            sim_watchdog_ms: 300,
         }
     }
 }
@@ -84,6 +89,13 @@ impl TorchSettings {
             if !(v.is_finite() && (0.0..=60.0).contains(&v)) {
                 return Err((key, v.to_string(), "0 to 60 s"));
             }
+        }
+        if !(300..=10_000).contains(&self.sim_watchdog_ms) {
+            return Err((
+                "torch.sim_watchdog_ms",
+                self.sim_watchdog_ms.to_string(),
+                "300 (the firmware's) to 10000 ms",
+            ));
         }
         if !(10..=5000).contains(&self.ack_timeout_ms) {
             return Err((
@@ -221,7 +233,9 @@ pub async fn start_sim(
     settings: &TorchSettings,
 ) -> Result<(bridge::PtaBridge, sim::BridgeSim), HardwareError> {
     let tables = settings.tables().map_err(config_error)?;
-    let (host, sim) = sim::BridgeSim::duplex();
+    let (host, sim) = sim::BridgeSim::duplex_with_watchdog(std::time::Duration::from_millis(
+        settings.sim_watchdog_ms,
+    ));
     let ack = std::time::Duration::from_millis(settings.ack_timeout_ms);
     let bridge = bridge::PtaBridge::connect(host, tables, ack).await?;
     Ok((bridge, sim))
