@@ -140,8 +140,12 @@ pub async fn start(settings: &Settings, args: &SimArgs, dir: &Path) -> anyhow::R
         Controller::Grbl => "grbl",
     });
     let motion = match controller {
-        Controller::Kflop => kflop_sim::start(&settings.motion, &motion_link).map(SimController::Kflop),
-        Controller::Grbl => grbl_sim::start(&settings.motion, &motion_link).map(SimController::Grbl),
+        Controller::Kflop => {
+            kflop_sim::start(&settings.motion, &motion_link).map(SimController::Kflop)
+        }
+        Controller::Grbl => {
+            grbl_sim::start(&settings.motion, &motion_link).map(SimController::Grbl)
+        }
     }
     .with_context(|| {
         format!(
