@@ -206,6 +206,9 @@ pub struct DemoArgs {
 /// deposition program in minutes rather than an hour.
 const DEMO_TIME_SCALE: f64 = 20.0;
 
+/// Slack for the simulated links in the demo, ms (see `run`).
+const DEMO_LINK_TIMEOUT_MS: u64 = 3000;
+
 /// Runs `mendcell demo`.
 pub fn run(args: &DemoArgs, settings: &Settings, out: &mut dyn Write) -> anyhow::Result<()> {
     if args.offline {
@@ -231,6 +234,13 @@ pub fn run(args: &DemoArgs, settings: &Settings, out: &mut dyn Write) -> anyhow:
         None if settings.motion.time_scale != 1.0 => settings.motion.time_scale,
         None => DEMO_TIME_SCALE,
     };
+    // The simulators share this machine's CPUs with the daemon (a real
+    // KFLOP and the bridge firmware run on their own clocks): on a busy
+    // laptop a status reply or a heartbeat can be late by more than the
+    // hardware timeouts, which would fail the demo for no fault of the cell.
+    settings.motion.link_timeout_ms = settings.motion.link_timeout_ms.max(DEMO_LINK_TIMEOUT_MS);
+    settings.torch.sim_watchdog_ms = settings.torch.sim_watchdog_ms.max(DEMO_LINK_TIMEOUT_MS);
+    settings.torch.ack_timeout_ms = settings.torch.ack_timeout_ms.max(DEMO_LINK_TIMEOUT_MS / 2);
     settings.motion.check().map_err(anyhow::Error::msg)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
