@@ -344,7 +344,11 @@ async fn a_simulated_cell_job_is_held_resumed_and_stopped_and_mtconnect_tells_it
     assert_eq!(status["snapshot"]["torch"]["arc"], false);
     let job = c.get(&format!("/api/v1/jobs/{id}")).await;
     let state = job["job"]["state"].as_str().unwrap_or("");
-    assert_eq!(state, "aborted", "after the e-stop: {:#}", job["transitions"]);
+    assert_eq!(
+        state, "aborted",
+        "after the e-stop: {:#}",
+        job["transitions"]
+    );
 
     // The agent's buffer from the gate on tells the story.
     let deadline = Instant::now() + Duration::from_secs(10);
