@@ -2,9 +2,17 @@
 //! simulated controller over a pty and report the sustained line rate and
 //! the lowest controller buffer fill once the first second has passed.
 //!
-//! The simulator runs `time_scale` times faster than real time, chosen so
-//! that the programmed feed consumes exactly `--rate` lines per second: the
-//! streamer must keep up with that rate for the buffer never to run dry.
+//! The simulator runs `time_scale` times faster than real time (issue 7:
+//! the simulators are time-scaled for tests), chosen so that the simulated
+//! machine, at the program's feed and with its own physics, consumes exactly
+//! `--rate` lines per second: the streamer must keep up with that rate for
+//! the buffer never to run dry. The physics sets how fast the machine runs
+//! the program at real time: the KFLOP runs the host's plan (full
+//! look-ahead) at the programmed feed along the path; grbl's planner holds
+//! 15 blocks and must always be able to stop within them, which caps the
+//! feed on 0.1 mm segments below the programmed one. That real-time rate is
+//! measured by running the simulator's model with an ideal host (no I/O),
+//! and printed with the scale.
 
 use std::io::Write;
 use std::time::{Duration, Instant};
@@ -15,7 +23,8 @@ use mend_geometry::gcode::{parse_program, GcodeConfig};
 
 use crate::config::Settings;
 use crate::hardware::motion::settings::{Controller, MotionSettings};
-use crate::hardware::motion::{grbl, grbl_sim, kflop, kflop_sim, StreamStats};
+use crate::hardware::motion::sim::SimStats;
+use crate::hardware::motion::{grbl, grbl_sim, kflop, kflop_sim, prepare, Step, StreamStats};
 use crate::hardware::transport::Endpoint;
 use crate::hardware::{ActionHandler, DeviceAction, HardwareError, Motion};
 
@@ -108,9 +117,48 @@ async fn stream(
     }
     let text = program_text(args.lines, args.segment_mm, args.feed);
     let program = parse_program(&text, &GcodeConfig::default()).context("benchmark program")?;
-    let segments_per_s = args.feed / 60.0 / args.segment_mm;
+    let prepared = prepare(&program, base).context("benchmark program")?;
+    let blocks: Vec<_> = prepared
+        .steps
+        .iter()
+        .filter_map(|s| match s {
+            Step::Run(blocks) => Some(blocks),
+            Step::Sync(_) => None,
+        })
+        .collect();
+    let path_mm: f64 = blocks.iter().flat_map(|r| r.iter()).map(|b| b.length).sum();
+    // What the machine does with this program at real time (time scale 1).
+    let (machine_lines, machine_s, limit) = match args.controller {
+        Controller::Kflop => {
+            let (segments, seconds) = kflop::planned_segments(&prepared, base);
+            (
+                segments,
+                seconds,
+                "the host plans the whole run, the board follows the plan".to_owned(),
+            )
+        }
+        Controller::Grbl => {
+            let lines: u64 = blocks.iter().map(|r| r.len() as u64).sum();
+            let seconds: f64 = blocks
+                .iter()
+                .map(|r| grbl_sim::machine_time(base, grbl::run_lines(r)))
+                .sum();
+            (
+                lines,
+                seconds,
+                format!(
+                    "its {}-block planner must be able to stop within the blocks it holds",
+                    base.grbl_planner_blocks
+                ),
+            )
+        }
+    };
+    if machine_lines == 0 || machine_s <= 0.0 {
+        bail!("the benchmark program has no motion");
+    }
+    let machine_rate = machine_lines as f64 / machine_s;
     let settings = MotionSettings {
-        time_scale: args.rate / segments_per_s,
+        time_scale: args.rate / machine_rate,
         // This box is shared: a scheduling stall is not a lost link here.
         link_timeout_ms: base.link_timeout_ms.max(1000),
         ..base.clone()
@@ -151,8 +199,19 @@ async fn stream(
     let rate = report.lines_sent as f64 / report.elapsed_s;
     writeln!(
         out,
-        "bench stream: controller {:?}, {} lines of {} mm at F{} (time scale {:.2}: the machine consumes {} lines/s)",
-        args.controller, args.lines, args.segment_mm, args.feed, settings.time_scale, args.rate
+        "bench stream: controller {:?}, {} lines of {} mm at F{}",
+        args.controller, args.lines, args.segment_mm, args.feed
+    )?;
+    writeln!(
+        out,
+        "  at real time the simulated machine runs it at {machine_rate:.0} lines/s, {:.1} of the programmed {:.1} mm/s ({limit})",
+        path_mm / machine_s,
+        args.feed / 60.0
+    )?;
+    writeln!(
+        out,
+        "  simulator time-scaled x{:.2} so that the machine consumes {} lines/s",
+        settings.time_scale, args.rate
     )?;
     writeln!(
         out,
@@ -178,6 +237,15 @@ async fn stream(
             "  min buffer fill: run shorter than one second, not measured"
         )?,
     }
+    if let (Some(first), Some(last)) = (first, last_sent) {
+        let (samples, empty, late) =
+            trace_summary(&sim_stats, first + Duration::from_secs(1), last);
+        writeln!(
+            out,
+            "  buffer empty in {empty} of {samples} samples after the first second; the simulator's 1 ms clock ticked > 4 ms late {late} times (the box did not run it); load average {}",
+            load_average()
+        )?;
+    }
     writeln!(
         out,
         "  overrun: {}, refused commands: {}",
@@ -199,6 +267,31 @@ async fn stream(
         }
     }
     Ok(())
+}
+
+/// Fill samples between `from` and `to`, how many found the buffer empty,
+/// and how many came more than 4 ms after the one before (the simulator
+/// samples every 1 ms tick: a longer gap is the box not running it).
+fn trace_summary(stats: &SimStats, from: Instant, to: Instant) -> (usize, usize, usize) {
+    let inside: Vec<_> = stats
+        .fill_trace
+        .iter()
+        .filter(|(t, _, _)| *t >= from && *t <= to)
+        .collect();
+    let empty = inside.iter().filter(|(_, fill, _)| *fill == 0).count();
+    let late = inside
+        .windows(2)
+        .filter(|w| w[1].0.duration_since(w[0].0) > Duration::from_millis(4))
+        .count();
+    (inside.len(), empty, late)
+}
+
+/// The 1, 5 and 15 minute load averages (other builds share this box).
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|| "unknown".to_owned())
 }
 
 async fn wait_connected(driver: &dyn Motion) -> anyhow::Result<()> {

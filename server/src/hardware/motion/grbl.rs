@@ -253,55 +253,11 @@ impl Inner {
         lines_sent: &mut u64,
     ) -> Result<(), HardwareError> {
         let mut acks: VecDeque<oneshot::Receiver<Result<(), HardwareError>>> = VecDeque::new();
-        let mut last: Option<[f64; 5]> = None;
-        let mut last_feed: Option<f64> = None;
-        let mut first = true;
-        let mut last_rapid: Option<bool> = None;
-        let mut since_number = usize::MAX;
+        let mut writer = LineWriter::default();
         for block in blocks {
             self.check_run(abort_gen, link_gen)?;
-            let end = [
-                block.end.x,
-                block.end.y,
-                block.end.z,
-                block.end.a,
-                block.end.b,
-            ];
             let mut text = String::with_capacity(48);
-            // A line number (for `Ln:`, the line in execution) on every
-            // line would cost ~7 of the RX buffer's 128 bytes per line; on
-            // blocks shorter than 20 ms one in ten is enough for the
-            // dashboard (the last number seen is kept).
-            if since_number >= 10 || block.length / block.v_max >= 0.02 {
-                let _ = write!(text, "N{}", block.line.min(9_999_999));
-                since_number = 0;
-            }
-            since_number += 1;
-            text.push_str("G53");
-            // Motion mode is modal: name it only when it changes (fewer bytes
-            // per line is more lines in the 128-byte RX buffer).
-            let rapid = block.feed_per_min.is_none();
-            if last_rapid != Some(rapid) {
-                text.push_str(if rapid { "G0" } else { "G1" });
-                last_rapid = Some(rapid);
-            }
-            for (i, letter) in ['X', 'Y', 'Z', 'A', 'B'].iter().enumerate() {
-                let changed = last.is_none_or(|l| (l[i] - end[i]).abs() > 5e-4);
-                // X Y Z always on the first line; A and B only when they move.
-                if changed && (i < 3 || last.is_some() || end[i] != 0.0) || (first && i < 3) {
-                    text.push(*letter);
-                    push_number(&mut text, end[i]);
-                }
-            }
-            if let Some(f) = block.feed_per_min {
-                if last_feed != Some(f) {
-                    text.push('F');
-                    push_number(&mut text, f);
-                    last_feed = Some(f);
-                }
-            }
-            first = false;
-            last = Some(end);
+            writer.line(block, &mut text);
             acks.push_back(self.send_line(text).await?);
             *lines_sent += 1;
             while let Some(front) = acks.front_mut() {
@@ -790,6 +746,84 @@ async fn serve<T: Transport>(
     }
 }
 
+/// Turns a run of planned blocks into grbl lines, each as short as it can be
+/// and still say the same: every byte is room the 128-byte RX buffer does
+/// not have for the next line.
+#[derive(Debug, Default)]
+pub struct LineWriter {
+    last: Option<[f64; 5]>,
+    last_feed: Option<f64>,
+    last_rapid: Option<bool>,
+    /// Machine seconds of the blocks since the last line number.
+    since_number_s: Option<f64>,
+}
+
+/// A line number (for `Ln:`, the line in execution) on every line would
+/// cost ~7 of the RX buffer's 128 bytes per line; one every 50 ms of motion
+/// still tells the dashboard (10 Hz) which line runs (the last number seen
+/// is kept).
+const NUMBER_EVERY_S: f64 = 0.05;
+
+impl LineWriter {
+    /// Appends the line for `block` (the next of the run) to `text`, no newline.
+    pub fn line(&mut self, block: &Block, text: &mut String) {
+        let end = [
+            block.end.x,
+            block.end.y,
+            block.end.z,
+            block.end.a,
+            block.end.b,
+        ];
+        let block_s = block.length / block.v_max;
+        if self
+            .since_number_s
+            .is_none_or(|s| s >= NUMBER_EVERY_S || block_s >= NUMBER_EVERY_S)
+        {
+            let _ = write!(text, "N{}", block.line.min(9_999_999));
+            self.since_number_s = Some(0.0);
+        }
+        if let Some(s) = self.since_number_s.as_mut() {
+            *s += block_s;
+        }
+        // Machine coordinates: the daemon resolved the work offsets itself.
+        text.push_str("G53");
+        // Motion mode is modal: name it only when it changes.
+        let rapid = block.feed_per_min.is_none();
+        if self.last_rapid != Some(rapid) {
+            text.push_str(if rapid { "G0" } else { "G1" });
+            self.last_rapid = Some(rapid);
+        }
+        let first = self.last.is_none();
+        for (i, letter) in ['X', 'Y', 'Z', 'A', 'B'].iter().enumerate() {
+            let changed = self.last.is_none_or(|l| (l[i] - end[i]).abs() > 5e-4);
+            // X Y Z always on the first line; A and B only when they move.
+            if changed && (i < 3 || !first || end[i] != 0.0) || (first && i < 3) {
+                text.push(*letter);
+                push_number(text, end[i]);
+            }
+        }
+        if let Some(f) = block.feed_per_min {
+            if self.last_feed != Some(f) {
+                text.push('F');
+                push_number(text, f);
+                self.last_feed = Some(f);
+            }
+        }
+        self.last = Some(end);
+    }
+}
+
+/// The lines the driver sends for one run of blocks (without the `G4 P0`
+/// that closes it).
+pub fn run_lines(blocks: &[Block]) -> impl Iterator<Item = String> + '_ {
+    let mut writer = LineWriter::default();
+    blocks.iter().map(move |block| {
+        let mut text = String::with_capacity(48);
+        writer.line(block, &mut text);
+        text
+    })
+}
+
 /// Writes `v` with three decimals and no trailing zeros (`1.5`, `-0.25`, `3`).
 fn push_number(text: &mut String, v: f64) {
     let start = text.len();
@@ -894,6 +928,32 @@ mod tests {
             push_number(&mut s, v);
             assert_eq!(s, want);
         }
+    }
+
+    #[test]
+    fn lines_say_what_changed_and_carry_a_number_every_50_ms() {
+        let s = MotionSettings::default();
+        let at = |i: usize| mend_geometry::gcode::Position::new(i as f64 * 0.1, 0.0, 0.0, 0.0, 0.0);
+        // 0.1 mm at F3000: 2 ms a block.
+        let mut blocks: Vec<Block> = (0..200)
+            .map(|i| Block::new(at(i), at(i + 1), Some(3000.0), i + 1, &s).expect("moves"))
+            .collect();
+        // A long block (0.2 s) is numbered whatever came before it.
+        let long_end = mend_geometry::gcode::Position::new(30.0, 0.0, 0.0, 0.0, 0.0);
+        blocks.push(Block::new(at(200), long_end, Some(3000.0), 999, &s).expect("moves"));
+        let lines: Vec<String> = run_lines(&blocks).collect();
+        assert_eq!(lines[0], "N1G53G1X0.1Y0Z0F3000");
+        assert_eq!(lines[1], "G53X0.2");
+        assert_eq!(lines[200], "N999G53X30");
+        let numbered: Vec<usize> = (0..200).filter(|&i| lines[i].starts_with('N')).collect();
+        for pair in numbered.windows(2) {
+            let gap_s = (pair[1] - pair[0]) as f64 * 0.002;
+            assert!(
+                (0.05 - 1e-9..=0.052 + 1e-9).contains(&gap_s),
+                "numbered lines {pair:?}: {gap_s} s apart"
+            );
+        }
+        assert!(numbered.len() >= 7, "{numbered:?}");
     }
 
     #[test]

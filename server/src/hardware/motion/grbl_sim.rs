@@ -392,6 +392,50 @@ impl GrblModel {
     }
 }
 
+/// Machine seconds the simulated grbl takes to run `lines` (G-code lines of
+/// one run of moves, as the driver sends them) when the host keeps its RX
+/// buffer as full as character counting allows: the fastest this program
+/// runs on this machine, with the planner's depth and the accelerations
+/// limiting it as they do live. `mendcell bench stream` sets the time scale
+/// from it.
+pub fn machine_time(settings: &MotionSettings, lines: impl IntoIterator<Item = String>) -> f64 {
+    run_with_ideal_host(settings, lines, 1e-3)
+}
+
+/// [`machine_time`], the model advanced in ticks of `step_s` machine seconds.
+fn run_with_ideal_host(
+    settings: &MotionSettings,
+    lines: impl IntoIterator<Item = String>,
+    step_s: f64,
+) -> f64 {
+    let mut model = GrblModel::new(settings);
+    let mut out = Vec::new();
+    let mut bytes = Vec::new();
+    let mut lines = lines.into_iter().peekable();
+    let mut t = 0.0;
+    loop {
+        while let Some(line) = lines.peek() {
+            // Unacknowledged bytes are the ones still in the model's RX.
+            let fits = model.rx.len() + line.len() < settings.grbl_rx_buffer;
+            if !fits && !model.rx.is_empty() {
+                break;
+            }
+            bytes.clear();
+            bytes.extend_from_slice(line.as_bytes());
+            bytes.push(b'\n');
+            lines.next();
+            model.on_input(&bytes, &mut out);
+        }
+        if lines.peek().is_none() && !model.moving() && model.rx.is_empty() {
+            return t;
+        }
+        model.tick(step_s, Instant::now(), &mut out);
+        out.clear();
+        model.stats.fill_trace.clear();
+        t += step_s;
+    }
+}
+
 fn target_get(p: &Position, axis: usize) -> f64 {
     [p.x, p.y, p.z, p.a, p.b][axis]
 }
@@ -465,6 +509,10 @@ impl SimDevice for GrblModel {
                 self.pos = e.block.end;
                 self.cur = None;
                 self.stats.executed += 1;
+                // grbl's main loop moves the next RX line into the planner
+                // while the steppers run; a tick covers several blocks, so
+                // refill between them too, not only once per tick.
+                self.pump(out);
             } else {
                 e.t += dt;
                 let (d, _) = e.profile.at(e.t);
@@ -541,5 +589,53 @@ impl SimDevice for GrblModel {
 
     fn stats(&mut self) -> &mut SimStats {
         &mut self.stats
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::hardware::motion::grbl::run_lines;
+
+    fn straight(n: usize, segment_mm: f64, feed: f64, s: &MotionSettings) -> Vec<Block> {
+        let at = |i: usize| Position::new(i as f64 * segment_mm, 0.0, 0.0, 0.0, 0.0);
+        (0..n)
+            .map(|i| Block::new(at(i), at(i + 1), Some(feed), i + 1, s).expect("moves"))
+            .collect()
+    }
+
+    #[test]
+    fn a_shallow_planner_caps_the_feed_on_short_segments() {
+        // grbl must be able to stop within the blocks behind the running
+        // one: on 0.1 mm segments at 500 mm/s² its 15 blocks allow
+        // sqrt(2 a · 14 · 0.1 mm) = 37.4 mm/s, not the programmed 50.
+        let s = MotionSettings::default();
+        let blocks = straight(5000, 0.1, 3000.0, &s);
+        let v = 500.0 / machine_time(&s, run_lines(&blocks));
+        let cap = (2.0 * s.accel_mm_per_s2 * 0.1 * (s.grbl_planner_blocks - 1) as f64).sqrt();
+        assert!((v - cap).abs() < 0.03 * cap, "{v} mm/s, planner cap {cap}");
+        // With room to stop, it runs at the programmed feed.
+        let deep = MotionSettings {
+            grbl_planner_blocks: 100,
+            ..s.clone()
+        };
+        // 500 mm at 50 mm/s, plus v/(2a) = 0.05 s for each of the two ramps.
+        let t = machine_time(&deep, run_lines(&blocks));
+        assert!((t - 10.1).abs() < 0.02, "{t} s with 100 blocks");
+    }
+
+    #[test]
+    fn the_machine_runs_alike_whatever_the_tick() {
+        // A time-scaled simulator ticks tens of milliseconds of machine time
+        // at once; the planner must still be refilled between the blocks of
+        // one tick, as grbl's main loop does while the steppers run.
+        let s = MotionSettings::default();
+        let blocks = straight(3000, 0.1, 3000.0, &s);
+        let fine = run_with_ideal_host(&s, run_lines(&blocks), 1e-3);
+        let coarse = run_with_ideal_host(&s, run_lines(&blocks), 1.5e-2);
+        assert!(
+            (coarse - fine).abs() < 0.02 * fine,
+            "{fine} s in 1 ms ticks, {coarse} s in 15 ms ticks"
+        );
     }
 }

@@ -249,6 +249,8 @@ impl Inner {
         let settings = self.settings().clone();
         let capacity = settings.kflop_buffer_segments;
         let lookahead = settings.kflop_lookahead_s;
+        // Segments that must have finished before a full buffer is topped up.
+        let refill = (capacity / 16).clamp(1, 64);
         let profiles = plan(blocks, settings.junction_deviation_mm);
         self.cmd("OpenBuf").await?;
         *lines_sent += 1;
@@ -266,10 +268,23 @@ impl Inner {
                 segments.push(self.linear_line(from, to, poly, t));
             });
             for (line, t) in segments.drain(..) {
-                // Wait for room: segments and look-ahead time.
+                // Wait for room: segments and look-ahead time. Once full,
+                // wait until a batch has finished: polling `ExecTime` for
+                // every freed segment costs a console round trip per
+                // segment, and the buffer holds far more than a poll period.
+                let mut full = false;
                 loop {
                     self.check_run(abort_gen, link_gen)?;
-                    let room = unfinished.len() + 1 < capacity && queued_t - done_t < lookahead;
+                    let (want_segments, want_s) = if full {
+                        (refill, lookahead * (1.0 - 1.0 / 16.0))
+                    } else {
+                        (1, lookahead)
+                    };
+                    // `ExecTime` counts finished segments only: one segment
+                    // longer than the look-ahead must not keep the next out
+                    // of the buffer until it has finished (a stop).
+                    let room = unfinished.len() + want_segments < capacity
+                        && (queued_t - done_t < want_s || unfinished.len() < 2);
                     if room {
                         break;
                     }
@@ -277,13 +292,13 @@ impl Inner {
                         self.start_exec(&mut executing).await?;
                         continue;
                     }
-                    let before = unfinished.len();
+                    if full {
+                        tokio::time::sleep(Duration::from_millis(1)).await;
+                    }
+                    full = true;
                     done_t = self.exec_time_restart(true).await?;
                     finish(&mut unfinished, done_t);
                     self.publish_progress(&unfinished, capacity);
-                    if unfinished.len() == before {
-                        tokio::time::sleep(Duration::from_millis(1)).await;
-                    }
                 }
                 replies.push_back(self.send(line).await?);
                 *lines_sent += 1;
@@ -666,6 +681,26 @@ impl Inner {
     }
 }
 
+/// `Linear` segments and machine seconds of `prepared`'s motion as this
+/// driver plans and sends it (one segment per profile phase); the board, and
+/// the simulator, execute them in exactly that time when never starved.
+pub fn planned_segments(prepared: &super::Prepared, settings: &MotionSettings) -> (u64, f64) {
+    let mut segments = 0u64;
+    let mut seconds = 0.0;
+    for step in &prepared.steps {
+        if let Step::Run(blocks) = step {
+            let profiles = plan(blocks, settings.junction_deviation_mm);
+            for (block, profile) in blocks.iter().zip(&profiles) {
+                linear_segments(block, profile, |_, _, _, t| {
+                    segments += 1;
+                    seconds += t;
+                });
+            }
+        }
+    }
+    (segments, seconds)
+}
+
 fn to_gpos(p: &AxesPosition) -> mend_geometry::gcode::Position {
     mend_geometry::gcode::Position::new(p.x, p.y, p.z, p.a, p.b)
 }
@@ -1043,5 +1078,50 @@ fn on_line(line: &[u8], pending: &mut VecDeque<Pending>) {
         front.error = Some(text.to_owned());
     } else {
         front.value = Some(text.to_owned());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mend_geometry::gcode::{parse_program, GcodeConfig};
+
+    #[test]
+    fn planned_segments_run_the_path_at_the_feed() {
+        // A gentle wave sampled every 0.1 mm in X: each segment is longer
+        // than 0.1 mm, and the board runs the path itself at F3000.
+        let mut text = String::from("G21 G90\nG1 F3000\n");
+        for i in 1..=2000 {
+            let x = i as f64 * 0.1;
+            let y = 0.5 * (x / 20.0 * std::f64::consts::TAU).sin();
+            text.push_str(&format!("X{x:.4} Y{y:.4}\n"));
+        }
+        let program = parse_program(&text, &GcodeConfig::default()).expect("parses");
+        let s = MotionSettings::default();
+        let prepared = crate::hardware::motion::prepare(&program, &s).expect("prepares");
+        let blocks: Vec<Block> = prepared
+            .steps
+            .iter()
+            .flat_map(|step| match step {
+                Step::Run(blocks) => blocks.clone(),
+                Step::Sync(_) => Vec::new(),
+            })
+            .collect();
+        let path: f64 = blocks.iter().map(|b| b.length).sum();
+        assert!(
+            path > 200.0 * 1.005,
+            "the wave makes the path longer: {path}"
+        );
+        let (segments, seconds) = planned_segments(&prepared, &s);
+        // One segment per block, plus the ramp phases at both ends.
+        assert!(
+            segments >= blocks.len() as u64 && segments <= blocks.len() as u64 + 4,
+            "{segments} segments for {} blocks",
+            blocks.len()
+        );
+        // At 50 mm/s along the path; each ramp (v/a = 0.1 s at 500 mm/s²)
+        // costs v/(2a) = 0.05 s over cruising.
+        let want = path / 50.0 + 2.0 * 0.05;
+        assert!((seconds - want).abs() < 0.01, "{seconds} s, want {want}");
     }
 }
