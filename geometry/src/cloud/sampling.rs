@@ -111,39 +111,37 @@ fn eliminate(points: &[Point3], n: usize, area_mm2: f64, max_cells: usize) -> Ve
     };
     let grid = CellGrid::new(points, reach, max_cells);
 
-    // Initial weights, in the grid's order for locality, then scattered.
-    let sorted_weights: Vec<u64> = grid
-        .sorted
-        .par_iter()
-        .zip(grid.order.par_iter())
-        .map(|(p, &i)| {
+    // Everything from here works on the grid's order, where a point's
+    // neighbours sit a few cache lines away (their weights and flags too);
+    // ties between equal weights still go by the original index.
+    let key: Vec<u64> = (0..m)
+        .into_par_iter()
+        .map(|k| {
             let mut sum = 0u64;
-            grid.for_each_within(p, reach, |j, d| {
-                if j != i {
+            grid.for_each_within(&grid.sorted[k], reach, |j, d| {
+                if j as usize != k {
                     sum += weight(d);
                 }
             });
             sum
         })
         .collect();
-    let mut key = vec![0u64; m];
-    for (&i, &w) in grid.order.iter().zip(&sorted_weights) {
-        key[i as usize] = w;
-    }
-    drop(sorted_weights);
 
-    let mut heap = LazyMaxHeap::new(key);
+    let mut heap = LazyMaxHeap::new(key, &grid.order);
+    let mut alive_sorted = vec![true; m];
     let mut remaining = m;
     while remaining > n {
-        let Some(i) = heap.pop() else { break };
-        alive[i as usize] = false;
+        let Some(k) = heap.pop() else { break };
+        alive_sorted[k as usize] = false;
         remaining -= 1;
-        let p = points[i as usize];
-        grid.for_each_within(&[p.x, p.y, p.z], reach, |j, d| {
-            if alive[j as usize] {
+        grid.for_each_within(&grid.sorted[k as usize], reach, |j, d| {
+            if alive_sorted[j as usize] {
                 heap.decrease(j, weight(d));
             }
         });
+    }
+    for (&i, &a) in grid.order.iter().zip(&alive_sorted) {
+        alive[i as usize] = a;
     }
     alive
 }
@@ -238,8 +236,9 @@ impl CellGrid {
         })
     }
 
-    /// Calls `f(index, distance)` for every point closer than `radius_mm`
-    /// (at most one cell) to `p`, `p` itself included when it is a point.
+    /// Calls `f(position, distance)` for every point closer than `radius_mm`
+    /// (at most one cell) to `p`, `p` itself included when it is a point;
+    /// `position` is the point's place in `sorted` (`order` maps it back).
     fn for_each_within(&self, p: &[f64; 3], radius_mm: f64, mut f: impl FnMut(u32, f64)) {
         debug_assert!(radius_mm <= self.cell_mm);
         let r2 = radius_mm * radius_mm;
@@ -256,7 +255,7 @@ impl CellGrid {
                     let q = &self.sorted[k];
                     let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2);
                     if d2 < r2 {
-                        f(self.order[k], d2.sqrt());
+                        f(k as u32, d2.sqrt());
                     }
                 }
             }
@@ -279,34 +278,39 @@ impl CellGrid {
 /// differ from the last one taken, and a pop costs a few pushes onto short
 /// vectors where a binary heap of every candidate sifted through ~20 levels
 /// of a table far larger than the cache.
-struct LazyMaxHeap {
+struct LazyMaxHeap<'a> {
     queue: RadixHeap,
+    /// Current weight of each slot.
     key: Vec<u64>,
+    /// What breaks a tie between slots of equal weight (the larger wins).
+    tie: &'a [u32],
 }
 
-impl LazyMaxHeap {
-    fn new(key: Vec<u64>) -> LazyMaxHeap {
+impl<'a> LazyMaxHeap<'a> {
+    fn new(key: Vec<u64>, tie: &'a [u32]) -> LazyMaxHeap<'a> {
         let mut queue = RadixHeap::new();
-        for (i, &k) in key.iter().enumerate() {
-            queue.push(RadixHeap::entry(k, i as u32));
+        for (slot, (&k, &t)) in key.iter().zip(tie).enumerate() {
+            queue.push(RadixHeap::entry(k, t, slot as u32));
         }
-        LazyMaxHeap { queue, key }
+        LazyMaxHeap { queue, key, tie }
     }
 
+    /// The slot of the heaviest weight.
     fn pop(&mut self) -> Option<u32> {
         loop {
-            let (stored, i) = RadixHeap::parts(self.queue.pop()?);
-            let current = self.key[i as usize];
+            let (stored, slot) = RadixHeap::parts(self.queue.pop()?);
+            let current = self.key[slot as usize];
             if stored == current {
-                return Some(i);
+                return Some(slot);
             }
-            self.queue.push(RadixHeap::entry(current, i));
+            self.queue
+                .push(RadixHeap::entry(current, self.tie[slot as usize], slot));
         }
     }
 
-    /// Lowers the weight of `i` (still in the queue) by `by`.
-    fn decrease(&mut self, i: u32, by: u64) {
-        let k = &mut self.key[i as usize];
+    /// Lowers the weight of `slot` (still in the queue) by `by`.
+    fn decrease(&mut self, slot: u32, by: u64) {
+        let k = &mut self.key[slot as usize];
         *k = k.saturating_sub(by);
     }
 }
@@ -329,15 +333,16 @@ impl RadixHeap {
         }
     }
 
-    /// (weight, index) as a value whose minimum is the heaviest weight, the
-    /// larger index first among equal weights.
-    fn entry(weight: u64, index: u32) -> u128 {
-        !((u128::from(weight) << 32) | u128::from(index))
+    /// (weight, tie, slot) as a value whose minimum is the heaviest weight,
+    /// the larger tie first among equal weights.
+    fn entry(weight: u64, tie: u32, slot: u32) -> u128 {
+        !((u128::from(weight) << 64) | (u128::from(tie) << 32) | u128::from(slot))
     }
 
+    /// (weight, slot) of an entry.
     fn parts(entry: u128) -> (u64, u32) {
         let v = !entry;
-        ((v >> 32) as u64, v as u32)
+        ((v >> 64) as u64, v as u32)
     }
 
     fn bucket(&self, value: u128) -> usize {
