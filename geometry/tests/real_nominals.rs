@@ -167,7 +167,12 @@ fn check(
 
 #[test]
 #[ignore = "fails today: the nut aligns (0.017 mm) but 4 regions are found, precision 0.17 \
-            (1597 false points); issue 3 open item"]
+            (1567 false points), all on the threaded bore (crests at r 14.3 mm, roots at 18.5 mm): \
+            mean signed distance -0.02 to -0.13 mm, smoothed depth 0.35-0.47 mm, just over \
+            min_region_depth; the cavity's region also grows into the thread. Likely a classifier \
+            defect at sharp concave edges narrower than the 1 mm smoothing: outside a groove a \
+            noisy point is nearer the other flank than its offset, inside it is not, so noise \
+            reads as missing material; issue 3 open item"]
 fn pyvista_hex_nut_with_a_cavity() {
     let Some(data) = shared_data() else { return };
     // The nut's axis is the file's y; it is already in mm (46 mm across corners).
