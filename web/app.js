@@ -626,14 +626,32 @@ function jobView(id) {
         add('Rapid length', `${p.rapid_length_mm.toFixed(1)} mm`); add('Estimated time', `${duration(p.estimated_time_s)} (lower bound)`);
       } catch (e) { showError('Reading the toolpath', e); }
     } else add('Toolpath', 'not generated yet');
-    const v = latest('verify') ?? latest('deviation_machined');
-    add('Verification', v ? v.name : 'none yet (the machined step verifies)');
+    const v = latest('verify');
+    if (v) {
+      try {
+        const j = await artifactJson(v);
+        add('Verification', `digital twin ${j.pass === false ? 'FAILED' : 'passed'}: ${twinFigures(j)}`);
+      } catch (e) { showError(`Reading ${v.name}`, e); }
+    } else add('Verification', 'none yet (the prepare step proves the programs)');
     const approve = h('button', { class: 'primary', type: 'button', 'data-testid': 'approve', disabled: !session.canOperate(),
       onclick: () => act('approve', `approved from the dashboard after review of the ${step} plan`), text: `Approve ${step === 'print' ? 'deposition' : 'milling'}` });
     gate.replaceChildren(h('h2', { text: `Operator gate: ${step === 'print' ? 'deposition' : 'milling'} waits for approval` }),
       h('dl', { class: 'kv' }, ...rows), h('div', { class: 'row', style: 'margin-top:12px' }, approve,
         session.canOperate() ? null : h('span', { class: 'ro-note', text: 'viewer: only an operator can approve' })));
     gate.hidden = false;
+  }
+
+  // The digital twin's figures from verify.json, with their bars.
+  function twinFigures(j) {
+    const m = j.mill ?? {}, d = j.deposit ?? {};
+    const mm = (x) => (typeof x === 'number' ? `${x.toFixed(3)} mm` : '?');
+    const parts = [`gouge ${mm(m.max_gouge_mm)} (bar 0.020 mm)`,
+      `left above Ip ${mm(m.max_leftover_mm)} (bar ${mm(m.leftover_bar_mm)})`,
+      `${m.collisions ?? '?'} collisions`];
+    if (typeof d.coverage === 'number') parts.push(`deposit coverage ${(d.coverage * 100).toFixed(2)} % (bar 99 %)`);
+    if (typeof d.overfill_mm3 === 'number') parts.push(`overfill ${d.overfill_mm3.toFixed(1)} mm³`);
+    if (Array.isArray(j.failures) && j.failures.length) parts.push(`refused: ${j.failures.join('; ')}`);
+    return parts.join(', ');
   }
 
   async function drawVerification() {
@@ -646,6 +664,11 @@ function jobView(id) {
         const pass = findKey(j, /^(pass|passed|ok)$/, (v) => typeof v === 'boolean');
         const rows = ['mean', 'p95', 'max'].map((k) => { const v = findKey(j, new RegExp(`^${k}(_abs)?(_deviation)?(_mm)?$`), (x) => typeof x === 'number'); return typeof v === 'number' ? `${k} ${v.toFixed(3)} mm` : null; }).filter(Boolean);
         const tol = findKey(j, /tolerance/, (x) => typeof x === 'number');
+        if (a.kind === 'verify') {
+          out.push(h('p', { 'data-testid': 'twin' }, h('b', { text: 'digital twin (mill.nc on the scan, deposit.nc on Ip): ' }),
+            pass === undefined ? '' : badge(pass ? 'PASS' : 'FAIL', pass ? 'ok' : 'bad'), ` ${twinFigures(j)}`));
+          continue;
+        }
         out.push(h('p', {}, h('b', { text: `${a.kind.replace('_', ' ')}${j.against ? ` (against ${j.against})` : ''}: ` }),
           pass === undefined ? '' : badge(pass ? 'PASS' : 'FAIL', pass ? 'ok' : 'bad'),
           ` ${rows.join(', ')}${tol !== undefined ? `; tolerance ${tol} mm` : ''}`));

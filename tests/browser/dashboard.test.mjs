@@ -284,9 +284,6 @@ try {
         const last = d.transitions.at(-1);
         await shot(page, '06-job-stopped.png');
         if (/not available in this build yet/.test(last.why)) throw new Pending(`the daemon has no step executor yet: ${last.why}`);
-        // Known open defect (closing note 2026-12-14): the digital twin refuses
-        // the programs the planner makes for the simulator's worn part.
-        if (/digital twin refuses the programs/.test(last.why)) throw new Pending(`known open defect, the twin refuses the programs: ${last.why}`);
         throw new Error(`the job stopped at ${d.job.state} before the first gate: ${last.why}`);
       }
       if (Date.now() - t0 > gateTimeoutMs) throw new Error(`still ${d.job.state} after ${gateTimeoutMs / 1000} s`);
@@ -296,6 +293,12 @@ try {
     await page.waitForTimeout(500);
     const { ink, total } = await canvasInk(page);
     check(ink > total * 0.01, `the scan and volumes drew only ${ink} pixels`);
+    // The gate shows the twin's verdict and figures, not a file name.
+    const gateText = await page.textContent('[data-testid=gate]');
+    check(/digital twin passed: gouge [0-9.]+ mm/.test(gateText), `the gate does not show the twin's result: ${gateText}`);
+    await page.waitForSelector('[data-testid=twin]', { timeout: 15000 });
+    const twin = await page.textContent('[data-testid=twin]');
+    check(/PASS/.test(twin) && /collisions/.test(twin), `the verification panel shows ${twin}`);
     await shot(page, '06-gate-machine.png');
     return `${(Date.now() - t0) / 1000} s to the gate; ${await page.textContent('[data-testid=gate]')}`.slice(0, 200);
   }, ['3D view drew the part']);
@@ -343,10 +346,21 @@ try {
   await step('e-stop', async () => {
     await page.click('#estop');
     await page.waitForSelector('#notices .notice', { timeout: 10000 });
-    const s = await cellStatus(page);
+    // The snapshot's motion state is the controller's last status poll
+    // (10 Hz): allow a few polls for the stop to show, then check that the
+    // position stands still.
+    const pressed = Date.now();
+    let s = await cellStatus(page);
+    while (s.snapshot.motion.state === 'running' && Date.now() - pressed < 1000) {
+      await page.waitForTimeout(50);
+      s = await cellStatus(page);
+    }
     const snap = s.snapshot;
     check(s.running_jobs.length === 0, `jobs still running after e-stop: ${s.running_jobs}`);
-    check(snap.motion.state !== 'running', `motion is ${snap.motion.state} after e-stop`);
+    check(snap.motion.state !== 'running', `motion is ${snap.motion.state} ${Date.now() - pressed} ms after e-stop`);
+    await page.waitForTimeout(300);
+    const later = (await cellStatus(page)).snapshot.motion.position;
+    check(JSON.stringify(later) === JSON.stringify(snap.motion.position), `the position still moves after the e-stop: ${JSON.stringify(snap.motion.position)} then ${JSON.stringify(later)}`);
     check(snap.torch.arc === false && snap.torch.pilot === false, 'the arc and pilot are off');
     if (jobId) {
       const d = await job(page, jobId);

@@ -193,7 +193,7 @@ pub fn write_outputs(dir: &Path, result: &ToolpathOutput) -> anyhow::Result<()> 
     write("deposit.nc", &result.deposit_nc)?;
     write(
         "verify.json",
-        &(serde_json::to_string_pretty(&result.verify)? + "\n"),
+        &(serde_json::to_string_pretty(&verify_json(&result.verify))? + "\n"),
     )?;
     write(
         "toolpath_report.json",
@@ -235,6 +235,19 @@ pub fn report_json(result: &ToolpathOutput) -> serde_json::Value {
             "mill": program("mill.nc", &result.mill),
             "deposit": program("deposit.nc", &result.deposit),
         },
-        "verification": result.verify,
+        "verification": verify_json(&result.verify),
     })
+}
+
+/// verify.json: the twin's figures, plus `"pass"` and the `"failures"`
+/// against the bars (empty when it passed), so a reader needs no
+/// copy of the bars.
+pub fn verify_json(verify: &mend_geometry::toolpath::VerifyReport) -> serde_json::Value {
+    let failures = verify.failures();
+    let mut value = serde_json::to_value(verify).unwrap_or(serde_json::Value::Null);
+    if let Some(map) = value.as_object_mut() {
+        map.insert("pass".into(), failures.is_empty().into());
+        map.insert("failures".into(), failures.into());
+    }
+    value
 }

@@ -545,7 +545,7 @@ pub async fn prepare(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
             "deposit.nc",
             toolpaths.deposit_nc.clone().into_bytes(),
         ));
-        artifacts.push(json_artifact("verify", "verify.json", &serde_json::to_value(&toolpaths.verify)?)?);
+        artifacts.push(json_artifact("verify", "verify.json", &crate::cli::toolpath::verify_json(&toolpaths.verify))?);
         let deviation: Vec<i32> = toolpaths
             .verify_deviation_mm
             .iter()
