@@ -236,11 +236,28 @@ fn synth_then_repair_writes_the_outputs_and_finds_the_damage() {
         "report.json",
         "prepared.stl",
         "deposit.stl",
+        "mill.nc",
+        "deposit.nc",
+        "verify.json",
+        "verify_mill.ply",
     ] {
         assert!(result.join(f).is_file(), "{f}");
     }
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(result.join("report.json")).unwrap()).unwrap();
+    // Toolpaths and the twin's proof (issue 5), in report.json too.
+    assert_eq!(report["toolpaths"]["mill"]["file"], "mill.nc");
+    assert!(report["toolpaths"]["mill"]["moves"].as_u64().unwrap() > 0);
+    assert!(
+        report["toolpaths"]["deposit"]["est_time_s"]
+            .as_f64()
+            .unwrap()
+            > 0.0
+    );
+    let verification = &report["verification"];
+    assert_eq!(verification["pass"], true, "{verification:#}");
+    assert_eq!(verification["mill"]["collisions"], 0);
+    assert!(verification["deposit"]["coverage"].as_f64().unwrap() >= 0.99);
     // The repair strategy (issue 4): volumes that balance, one checked cut.
     let v = &report["volumes"];
     let (nominal, prepared, deposit) = (

@@ -165,13 +165,41 @@ pub fn run_repair(
     .with_context(|| format!("repair strategy for {}", nominal_path.display()))?;
     timings.insert("strategy", t.elapsed().as_secs_f64() * 1e3);
 
+    // Toolpaths and their proof on the cleaned scan (issue 5), as the
+    // daemon's prepare step makes them; offline, a refusal is reported,
+    // not fatal, so the programs can be inspected.
+    let t = Instant::now();
+    let toolpath_regions: Vec<mend_geometry::toolpath::ToolpathRegion> = plan
+        .regions
+        .iter()
+        .map(|r| mend_geometry::toolpath::ToolpathRegion {
+            id: r.id,
+            a_deg: r.a_deg,
+            b_deg: r.b_deg,
+            access_axis: r.access_axis,
+            deposit: r.deposit.clone(),
+        })
+        .collect();
+    let toolpaths = mend_geometry::toolpath::plan_and_verify(
+        &plan.prepared,
+        &toolpath_regions,
+        &result.clean_scan,
+        &crate::toolpath_settings::toolpath_config(settings, "offline"),
+    )
+    .with_context(|| format!("toolpaths for {}", nominal_path.display()))?;
+    timings.insert("toolpaths", t.elapsed().as_secs_f64() * 1e3);
+
     let t = Instant::now();
     write_outputs(dir, &result)?;
     write_plan(dir, &plan)?;
+    super::toolpath::write_outputs(dir, &toolpaths)?;
     timings.insert("write", t.elapsed().as_secs_f64() * 1e3);
     timings.insert("total", total.elapsed().as_secs_f64() * 1e3);
     let mut report = report_json(&result, &timings);
     add_plan(&mut report, &plan);
+    let fragment = super::toolpath::report_json(&toolpaths);
+    report["toolpaths"] = fragment["toolpaths"].clone();
+    report["verification"] = fragment["verification"].clone();
     let report_path = dir.join("report.json");
     std::fs::write(&report_path, serde_json::to_vec_pretty(&report)?)
         .with_context(|| format!("cannot write {}", report_path.display()))?;
@@ -187,6 +215,20 @@ pub fn run_repair(
             result.damage.regions.len(),
             result.damage.damaged_count(),
             total.elapsed().as_secs_f64()
+        ),
+    );
+    let failures = toolpaths.verify.failures();
+    super::out_line(
+        out,
+        &format!(
+            "toolpaths: mill.nc {} moves, deposit.nc {} moves; digital twin {}",
+            toolpaths.mill.moves,
+            toolpaths.deposit.moves,
+            if failures.is_empty() {
+                "passed".to_owned()
+            } else {
+                format!("refuses them: {}", failures.join("; "))
+            }
         ),
     );
     let v = &plan.volumes;
