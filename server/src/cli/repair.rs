@@ -169,17 +169,7 @@ pub fn run_repair(
     // daemon's prepare step makes them; offline, a refusal is reported,
     // not fatal, so the programs can be inspected.
     let t = Instant::now();
-    let toolpath_regions: Vec<mend_geometry::toolpath::ToolpathRegion> = plan
-        .regions
-        .iter()
-        .map(|r| mend_geometry::toolpath::ToolpathRegion {
-            id: r.id,
-            a_deg: r.a_deg,
-            b_deg: r.b_deg,
-            access_axis: r.access_axis,
-            deposit: r.deposit.clone(),
-        })
-        .collect();
+    let toolpath_regions = super::toolpath::toolpath_regions(&plan);
     let toolpaths = mend_geometry::toolpath::plan_and_verify(
         &plan.prepared,
         &toolpath_regions,

@@ -251,3 +251,21 @@ pub fn verify_json(verify: &mend_geometry::toolpath::VerifyReport) -> serde_json
     }
     value
 }
+
+/// The toolpath regions of a repair plan: each cut's table pose, access
+/// axis and deposit volume (what `mendcell repair` and the daemon's prepare
+/// step hand to `plan_and_verify`).
+pub fn toolpath_regions(
+    plan: &mend_geometry::strategy::RepairPlan,
+) -> Vec<mend_geometry::toolpath::ToolpathRegion> {
+    plan.regions
+        .iter()
+        .map(|r| mend_geometry::toolpath::ToolpathRegion {
+            id: r.id,
+            a_deg: r.a_deg,
+            b_deg: r.b_deg,
+            access_axis: r.access_axis,
+            deposit: r.deposit.clone(),
+        })
+        .collect()
+}

@@ -509,17 +509,7 @@ pub async fn prepare(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
         }
         progress.progress("toolpaths", 0.5);
         let started = Instant::now();
-        let regions: Vec<mend_geometry::toolpath::ToolpathRegion> = plan
-            .regions
-            .iter()
-            .map(|r| mend_geometry::toolpath::ToolpathRegion {
-                id: r.id,
-                a_deg: r.a_deg,
-                b_deg: r.b_deg,
-                access_axis: r.access_axis,
-                deposit: r.deposit.clone(),
-            })
-            .collect();
+        let regions = crate::cli::toolpath::toolpath_regions(&plan);
         let toolpaths = mend_geometry::toolpath::plan_and_verify(
             &plan.prepared,
             &regions,
