@@ -44,6 +44,7 @@ pub fn fast_cell_settings(data_dir: &std::path::Path) -> Settings {
 }
 
 struct Client {
+    host: String,
     base: String,
     token: String,
     http: reqwest::Client,
@@ -141,7 +142,22 @@ async fn started_job(
     tokio::sync::oneshot::Sender<()>,
     tokio::task::JoinHandle<Result<(), mendcell::app::ServeError>>,
 ) {
-    let settings = fast_cell_settings(dir);
+    let (c, id, stop, server) = created_job(fast_cell_settings(dir)).await;
+    let (code, body) = c.post(&format!("/api/v1/jobs/{id}/start")).await;
+    assert_eq!(code, 200, "{body}");
+    (c, id, stop, server)
+}
+
+/// Starts the daemon with `settings`, resets the cell and uploads the
+/// generated die as a new job (not started).
+async fn created_job(
+    settings: Settings,
+) -> (
+    Client,
+    i64,
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<(), mendcell::app::ServeError>>,
+) {
     let app = mendcell::cli::serve::start_daemon(settings).await.unwrap();
     let port = app.port();
     let (token, hash) = new_secret().unwrap();
@@ -155,6 +171,7 @@ async fn started_job(
         let _ = stopped.await;
     }));
     let c = Client {
+        host: format!("127.0.0.1:{port}"),
         base: format!("http://127.0.0.1:{port}"),
         token,
         http: reqwest::Client::new(),
@@ -195,9 +212,6 @@ async fn started_job(
         .await
         .unwrap();
     let id = created["job"]["id"].as_i64().unwrap();
-    let (code, body) = c.post(&format!("/api/v1/jobs/{id}/start")).await;
-    assert_eq!(code, 200, "{body}");
-
     (c, id, stop, server)
 }
 
@@ -389,21 +403,121 @@ async fn a_simulated_cell_job_is_held_resumed_and_stopped_and_mtconnect_tells_it
     server.await.unwrap().unwrap();
 }
 
+/// What the live feed told about one job while it was followed.
+#[derive(Default)]
+struct Feed {
+    /// Every `job_transition` event, in arrival order.
+    transitions: Vec<Value>,
+    /// `(step, stage, fraction)` of every `step_progress` event.
+    progress: Vec<(String, String, f64)>,
+    /// `(state, [x, y, z, a, b])` of every `position` event.
+    positions: Vec<(String, Vec<f64>)>,
+}
+
+impl Feed {
+    /// Reads the feed until `job` reaches `want`; fails on a failed or
+    /// aborted job, and after `limit`.
+    async fn follow(&mut self, ws: &mut common::Ws, job: i64, want: &str, limit: Duration) {
+        let deadline = Instant::now() + limit;
+        loop {
+            assert!(
+                Instant::now() < deadline,
+                "job {job} not {want} in {limit:?}"
+            );
+            let ev = ws.next_json().await;
+            match ev["type"].as_str() {
+                Some("job_transition") if ev["job_id"] == job => {
+                    let to = ev["transition"]["to_state"].as_str().unwrap().to_owned();
+                    self.transitions.push(ev["transition"].clone());
+                    assert!(
+                        !to.starts_with("failed") && !to.starts_with("aborted"),
+                        "job {job} went {to} while waiting for {want}: {:#}",
+                        ev["transition"]
+                    );
+                    if to == want {
+                        return;
+                    }
+                }
+                Some("step_progress") if ev["job_id"] == job => self.progress.push((
+                    ev["step"].as_str().unwrap().to_owned(),
+                    ev["stage"].as_str().unwrap().to_owned(),
+                    ev["fraction"].as_f64().unwrap(),
+                )),
+                Some("position") => {
+                    let p = &ev["position"];
+                    let axes = ["x", "y", "z", "a", "b"]
+                        .iter()
+                        .map(|k| p[k].as_f64().unwrap())
+                        .collect();
+                    self.positions
+                        .push((ev["state"].as_str().unwrap().to_owned(), axes));
+                }
+                _ => {}
+            }
+        }
+    }
+
+    /// The distinct positions reported while the machine was running.
+    fn running_positions(&self) -> usize {
+        let mut seen: Vec<&Vec<f64>> = self
+            .positions
+            .iter()
+            .filter(|(state, _)| state == "running")
+            .map(|(_, p)| p)
+            .collect();
+        seen.dedup();
+        seen.len()
+    }
+}
+
 /// The whole repair on the simulated cell: scanned through M119 programs,
 /// aligned, extracted, prepared and proved by the twin, milled on the
 /// simulated KFLOP, re-scanned against Ip, deposited through the PTA
-/// bridge interlocks, re-scanned against the nominal.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_repair_job_runs_from_created_to_printed_on_the_simulated_cell() {
-    let dir = tempfile::tempdir().unwrap();
-    // MENDCELL_KEEP_TEST_DIR=DIR keeps the job's data (artifacts, database)
-    // for a look after a failure.
-    let kept = std::env::var_os("MENDCELL_KEEP_TEST_DIR").map(std::path::PathBuf::from);
-    let data_dir = kept.as_deref().unwrap_or(dir.path());
-    let (c, id, stop, server) = started_job(data_dir).await;
-    let job = c
-        .wait_state(id, "awaiting_approval:machine", Duration::from_secs(600))
-        .await;
+/// bridge interlocks, re-scanned against the nominal. The test drives it
+/// as a client would (issue 6): actions over REST, and it waits on the
+/// WebSocket feed, not by polling: every persisted transition must be
+/// announced there in order, geometry steps report their stages, and the
+/// position moves on the `position` topic while the programs run.
+async fn a_repair_job_runs_from_created_to_printed(settings: Settings) {
+    let (c, id, stop, server) = created_job(settings).await;
+    let mut ws = common::connect_ws(&c.host, &c.token, &format!("job:{id},position")).await;
+    let mut feed = Feed::default();
+    // What was stored before the subscription (the job's creation) was
+    // announced before anyone listened.
+    let before = c.get(&format!("/api/v1/jobs/{id}")).await["transitions"]
+        .as_array()
+        .unwrap()
+        .len();
+    let (code, body) = c.post(&format!("/api/v1/jobs/{id}/start")).await;
+    assert_eq!(code, 200, "{body}");
+
+    feed.follow(
+        &mut ws,
+        id,
+        "awaiting_approval:machine",
+        Duration::from_secs(600),
+    )
+    .await;
+    for step in ["align", "extract", "prepare"] {
+        let stages: Vec<&(String, String, f64)> =
+            feed.progress.iter().filter(|(s, _, _)| s == step).collect();
+        assert!(
+            !stages.is_empty(),
+            "no progress from {step}: {:?}",
+            feed.progress
+        );
+        assert!(
+            stages
+                .iter()
+                .all(|(_, stage, f)| !stage.is_empty() && (0.0..=1.0).contains(f)),
+            "{step}: {stages:?}"
+        );
+    }
+    assert!(
+        feed.running_positions() >= 2,
+        "the table moved between views on the position topic"
+    );
+    let job = c.get(&format!("/api/v1/jobs/{id}")).await;
     let report = c.artifact_json(&job, "report").await;
     assert_eq!(
         report["damage"]["regions"].as_array().unwrap().len(),
@@ -421,17 +535,43 @@ async fn a_repair_job_runs_from_created_to_printed_on_the_simulated_cell() {
 
     let (code, body) = c.post(&format!("/api/v1/jobs/{id}/approve")).await;
     assert_eq!(code, 200, "{body}");
-    let job = c
-        .wait_state(id, "awaiting_approval:print", Duration::from_secs(600))
-        .await;
+    let moved_before = feed.running_positions();
+    feed.follow(
+        &mut ws,
+        id,
+        "awaiting_approval:print",
+        Duration::from_secs(600),
+    )
+    .await;
+    assert!(
+        feed.running_positions() > moved_before + 10,
+        "the position moves on the feed while the mill program runs"
+    );
+    let job = c.get(&format!("/api/v1/jobs/{id}")).await;
     let machined = c.artifact_json(&job, "deviation_machined").await;
     assert_eq!(machined["pass"], true, "{machined:#}");
 
     let (code, body) = c.post(&format!("/api/v1/jobs/{id}/approve")).await;
     assert_eq!(code, 200, "{body}");
-    let job = c.wait_state(id, "printed", Duration::from_secs(600)).await;
+    feed.follow(&mut ws, id, "printed", Duration::from_secs(600))
+        .await;
+    let job = c.get(&format!("/api/v1/jobs/{id}")).await;
+    assert_eq!(job["job"]["state"], "printed");
     let printed = c.artifact_json(&job, "deviation_printed").await;
     assert_eq!(printed["pass"], true, "{printed:#}");
+
+    // Every transition the store holds was announced, in the same order,
+    // and nothing else was (a transition is written before it is
+    // announced, so the list is complete once `printed` arrived).
+    let stored: Vec<&Value> = job["transitions"].as_array().unwrap()[before..]
+        .iter()
+        .collect();
+    let key = |t: &Value| (t["id"].clone(), t["to_state"].clone());
+    assert_eq!(
+        feed.transitions.iter().map(key).collect::<Vec<_>>(),
+        stored.iter().map(|t| key(t)).collect::<Vec<_>>(),
+        "the feed announced every stored transition in order"
+    );
 
     // The cell ends idle with the arc off (the status is polled at
     // `status_hz`, so the last program's end shows within a few periods).
@@ -447,4 +587,28 @@ async fn a_repair_job_runs_from_created_to_printed_on_the_simulated_cell() {
     assert_eq!(status["snapshot"]["motion"]["state"], "idle", "{status:#}");
     let _ = stop.send(());
     server.await.unwrap().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_repair_job_runs_from_created_to_printed_on_the_simulated_cell() {
+    let dir = tempfile::tempdir().unwrap();
+    // MENDCELL_KEEP_TEST_DIR=DIR keeps the job's data (artifacts, database)
+    // for a look after a failure.
+    let kept = std::env::var_os("MENDCELL_KEEP_TEST_DIR").map(std::path::PathBuf::from);
+    let data_dir = kept.as_deref().unwrap_or(dir.path());
+    a_repair_job_runs_from_created_to_printed(fast_cell_settings(data_dir)).await;
+}
+
+/// The same job with the store on PostgreSQL (`database.url`), the
+/// daemon's other backend (issue 6: the suite runs against both).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_repair_job_runs_from_created_to_printed_with_the_store_on_postgresql() {
+    let schema = format!("cell_job_{}", std::process::id());
+    let Some(url) = common::fresh_postgres_schema(&schema, "the cell job").await else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let mut settings = fast_cell_settings(dir.path());
+    settings.database.url = url;
+    a_repair_job_runs_from_created_to_printed(settings).await;
 }

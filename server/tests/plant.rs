@@ -1056,28 +1056,11 @@ fn the_deploy_reference_config_is_valid() {
 /// MENDCELL_TEST_POSTGRES_URL is set (scripts/test sets it), else a SQLite
 /// file (WAL lets two daemons share it on one host).
 async fn shared_database(dir: &Path, test: &str) -> String {
-    match std::env::var("MENDCELL_TEST_POSTGRES_URL") {
-        Ok(url) if !url.is_empty() => {
-            let schema = format!("fleet_{test}_{}", std::process::id());
-            let admin = sqlx::postgres::PgPool::connect(&url).await.unwrap();
-            sqlx::query(&format!("DROP SCHEMA IF EXISTS {schema} CASCADE"))
-                .execute(&admin)
-                .await
-                .unwrap();
-            sqlx::query(&format!("CREATE SCHEMA {schema}"))
-                .execute(&admin)
-                .await
-                .unwrap();
-            admin.close().await;
-            let sep = if url.contains('?') { '&' } else { '?' };
-            format!("{url}{sep}options=-c%20search_path%3D{schema}")
-        }
-        _ => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "CI must run the fleet test on PostgreSQL: set MENDCELL_TEST_POSTGRES_URL"
-            );
-            println!("SKIPPED: fleet test on PostgreSQL (set MENDCELL_TEST_POSTGRES_URL); running it on a shared SQLite file");
+    let schema = format!("fleet_{test}_{}", std::process::id());
+    match common::fresh_postgres_schema(&schema, "the fleet test").await {
+        Some(url) => url,
+        None => {
+            println!("the fleet test runs on a shared SQLite file instead");
             format!("sqlite://{}?mode=rwc", dir.join("fleet.db").display())
         }
     }

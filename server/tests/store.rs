@@ -1,6 +1,8 @@
 //! The store against SQLite always, and against PostgreSQL when
 //! MENDCELL_TEST_POSTGRES_URL is set (each test in its own schema).
 
+mod common;
+
 use mendcell::jobs::state::{ArtifactRef, State, Step};
 use mendcell::store::{NewTransition, Store, StoreError};
 
@@ -17,38 +19,17 @@ fn artifact(name: &str, sha: char) -> ArtifactRef {
 /// A store per backend: SQLite in `dir`, plus PostgreSQL in a fresh schema.
 async fn stores(dir: &std::path::Path, test: &str) -> Vec<(&'static str, Store)> {
     let mut stores = vec![("sqlite", Store::open("", dir).await.unwrap())];
-    match std::env::var("MENDCELL_TEST_POSTGRES_URL") {
-        Ok(url) if !url.is_empty() => {
-            let schema = format!(
-                "t_{test}_{}_{}",
-                std::process::id(),
-                dir.file_name()
-                    .unwrap()
-                    .to_string_lossy()
-                    .to_lowercase()
-                    .replace(|c: char| !c.is_ascii_alphanumeric(), "")
-            );
-            let admin = sqlx::postgres::PgPool::connect(&url).await.unwrap();
-            sqlx::query(&format!("DROP SCHEMA IF EXISTS {schema} CASCADE"))
-                .execute(&admin)
-                .await
-                .unwrap();
-            sqlx::query(&format!("CREATE SCHEMA {schema}"))
-                .execute(&admin)
-                .await
-                .unwrap();
-            admin.close().await;
-            let sep = if url.contains('?') { '&' } else { '?' };
-            let url = format!("{url}{sep}options=-c%20search_path%3D{schema}");
-            stores.push(("postgres", Store::connect(&url).await.unwrap()));
-        }
-        _ => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "CI must run the PostgreSQL store tests: set MENDCELL_TEST_POSTGRES_URL"
-            );
-            println!("SKIPPED: PostgreSQL store tests (set MENDCELL_TEST_POSTGRES_URL)");
-        }
+    let schema = format!(
+        "t_{test}_{}_{}",
+        std::process::id(),
+        dir.file_name()
+            .unwrap()
+            .to_string_lossy()
+            .to_lowercase()
+            .replace(|c: char| !c.is_ascii_alphanumeric(), "")
+    );
+    if let Some(url) = common::fresh_postgres_schema(&schema, "the store tests").await {
+        stores.push(("postgres", Store::connect(&url).await.unwrap()));
     }
     stores
 }

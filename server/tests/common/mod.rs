@@ -51,6 +51,38 @@ endfacet
 endsolid t
 ";
 
+/// A fresh, empty PostgreSQL schema named `schema` on the server at
+/// MENDCELL_TEST_POSTGRES_URL (scripts/test starts one and sets it), as a
+/// URL whose connections use it. None when the variable is unset: then
+/// `what` is printed as SKIPPED, and under CI (where nothing may be
+/// skipped) the test fails.
+pub async fn fresh_postgres_schema(schema: &str, what: &str) -> Option<String> {
+    match std::env::var("MENDCELL_TEST_POSTGRES_URL") {
+        Ok(url) if !url.is_empty() => {
+            let admin = sqlx::postgres::PgPool::connect(&url)
+                .await
+                .expect("the PostgreSQL server at MENDCELL_TEST_POSTGRES_URL answers");
+            for sql in [
+                format!("DROP SCHEMA IF EXISTS {schema} CASCADE"),
+                format!("CREATE SCHEMA {schema}"),
+            ] {
+                sqlx::query(&sql).execute(&admin).await.unwrap();
+            }
+            admin.close().await;
+            let sep = if url.contains('?') { '&' } else { '?' };
+            Some(format!("{url}{sep}options=-c%20search_path%3D{schema}"))
+        }
+        _ => {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "CI must run {what} on PostgreSQL: set MENDCELL_TEST_POSTGRES_URL"
+            );
+            println!("SKIPPED: {what} on PostgreSQL (set MENDCELL_TEST_POSTGRES_URL)");
+            None
+        }
+    }
+}
+
 pub struct TestApp {
     pub base: String,
     pub port: u16,
@@ -209,21 +241,26 @@ impl TestApp {
     }
 
     pub async fn ws(&self, topics: &str) -> Ws {
-        let mut request =
-            tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(
-                format!("ws://127.0.0.1:{}/api/v1/events?topics={topics}", self.port),
-            )
-            .unwrap();
-        request.headers_mut().insert(
-            "authorization",
-            format!("Bearer {}", self.viewer).parse().unwrap(),
-        );
-        let (stream, _) = tokio_tungstenite::connect_async(request).await.unwrap();
-        let mut ws = Ws { stream };
-        let ack = ws.next_json().await;
-        assert_eq!(ack["type"], "subscribed", "{ack}");
-        ws
+        connect_ws(&format!("127.0.0.1:{}", self.port), &self.viewer, topics).await
     }
+}
+
+/// Opens `/api/v1/events?topics=...` on the daemon at `host` (host:port)
+/// with `token`, and waits for the subscription's acknowledgement.
+pub async fn connect_ws(host: &str, token: &str, topics: &str) -> Ws {
+    let mut request =
+        tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(format!(
+            "ws://{host}/api/v1/events?topics={topics}"
+        ))
+        .unwrap();
+    request
+        .headers_mut()
+        .insert("authorization", format!("Bearer {token}").parse().unwrap());
+    let (stream, _) = tokio_tungstenite::connect_async(request).await.unwrap();
+    let mut ws = Ws { stream };
+    let ack = ws.next_json().await;
+    assert_eq!(ack["type"], "subscribed", "{ack}");
+    ws
 }
 
 pub struct Ws {
