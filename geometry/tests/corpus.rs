@@ -14,25 +14,7 @@ const MUST_FAIL: &[&str] = &[
     "ply_cases/ply-rs/single_elements_err_ascii.ply",
 ];
 
-fn shared_data() -> Option<PathBuf> {
-    let dir = std::env::var_os("MENDCELL_SHARED_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data"));
-    if dir.is_dir() {
-        return Some(dir);
-    }
-    // CI always has shared/ beside the clone: missing data there is a failure.
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "shared test data not found at {}; set MENDCELL_SHARED_DATA",
-        dir.display()
-    );
-    eprintln!(
-        "SKIPPED: shared test data not found at {} (set MENDCELL_SHARED_DATA)",
-        dir.display()
-    );
-    None
-}
+use mendcell_test_support::shared_data;
 
 fn corpus_files(root: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();

@@ -11,7 +11,7 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use mend_geometry::cloud::sampling::sample_uniform;
 use mend_geometry::cloud::PointIndex;
@@ -21,25 +21,7 @@ use mend_geometry::mesh::TriMesh;
 use mend_geometry::synth::{default_scene, place_damage, DamageKind, DamagedPart, ScannerModel};
 use nalgebra::{Translation3, UnitQuaternion};
 
-fn shared_data() -> Option<PathBuf> {
-    let dir = std::env::var_os("MENDCELL_SHARED_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data"));
-    if dir.is_dir() {
-        return Some(dir);
-    }
-    // CI always has shared/ beside the clone: missing data there is a failure.
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "shared test data not found at {}; set MENDCELL_SHARED_DATA",
-        dir.display()
-    );
-    eprintln!(
-        "SKIPPED: shared test data not found at {} (set MENDCELL_SHARED_DATA)",
-        dir.display()
-    );
-    None
-}
+use mendcell_test_support::shared_data;
 
 /// Loads a mesh, scales it to mm and turns it so `up_in_file` points +z.
 fn load(path: &Path, scale_to_mm: f64, up_in_file: Vector3) -> TriMesh {

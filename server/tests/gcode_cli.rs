@@ -124,23 +124,9 @@ fn gcode_check_needs_a_file() {
 /// The shared KMotion and cncjs programs, if present.
 #[test]
 fn gcode_check_on_shared_programs() {
-    let root = std::env::var_os("MENDCELL_SHARED_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data"));
-    let dir = root.join("gcode");
-    if !dir.is_dir() {
-        if std::env::var_os("CI").is_some() {
-            panic!(
-                "shared data not found at {}; set MENDCELL_SHARED_DATA",
-                dir.display()
-            );
-        }
-        println!(
-            "SKIPPED: shared G-code programs not found at {}",
-            dir.display()
-        );
+    let Some(dir) = mendcell_test_support::shared_data_subdir("gcode") else {
         return;
-    }
+    };
     let circle = dir.join("cncjs_parser_fixtures/circle.gcode");
     let drill = dir.join("kmotion/G83_Peck_Drill_Cycle.ngc");
     let tmp = tempfile::tempdir().unwrap();

@@ -18,38 +18,11 @@ use std::process::Command;
 use mend_geometry::gcode::{self, CanonicalMove, GcodeConfig, MoveKind, Plane, Position};
 
 fn rs274() -> Option<PathBuf> {
-    let path = std::env::var_os("PATH")?;
-    let found = std::env::split_paths(&path)
-        .map(|dir| dir.join("rs274"))
-        .find(|p| p.is_file());
-    if found.is_none() {
-        if std::env::var_os("CI").is_some() {
-            panic!("rs274 not on PATH; CI must install it: apt-get install -y linuxcnc-uspace");
-        }
-        println!("SKIPPED: rs274 not installed (apt-get install linuxcnc-uspace)");
-    }
-    found
+    mendcell_test_support::program_on_path("rs274", "apt-get install linuxcnc-uspace")
 }
 
 fn shared_gcode_dir() -> Option<PathBuf> {
-    let root = std::env::var_os("MENDCELL_SHARED_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data"));
-    let dir = root.join("gcode");
-    if dir.is_dir() {
-        return Some(dir);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!(
-            "shared data not found at {}; set MENDCELL_SHARED_DATA",
-            dir.display()
-        );
-    }
-    println!(
-        "SKIPPED: shared G-code programs not found at {}",
-        dir.display()
-    );
-    None
+    mendcell_test_support::shared_data_subdir("gcode")
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]

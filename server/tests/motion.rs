@@ -1,7 +1,6 @@
 //! The KFLOP and grbl drivers against their simulators over real ptys:
 //! the driver opens the pty slave exactly as it opens /dev/kflop.
 
-use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -125,22 +124,10 @@ async fn wait_connected(motion: &dyn Motion, want: bool, limit: Duration) {
 }
 
 fn shared_gcode(name: &str) -> Option<String> {
-    let root = std::env::var_os("MENDCELL_SHARED_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data"));
-    let path = root.join("gcode").join(name);
+    let path = mendcell_test_support::shared_data_subdir("gcode")?.join(name);
     match std::fs::read_to_string(&path) {
         Ok(text) => Some(text),
-        Err(_) if std::env::var_os("CI").is_some() => {
-            panic!(
-                "shared data not found at {}; set MENDCELL_SHARED_DATA",
-                path.display()
-            )
-        }
-        Err(_) => {
-            println!("SKIPPED: {} not found", path.display());
-            None
-        }
+        Err(e) => panic!("{}: {e}", path.display()),
     }
 }
 

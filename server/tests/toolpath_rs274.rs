@@ -13,17 +13,7 @@ use mend_geometry::toolpath::cases::{pocket_case, Face, PocketSpec};
 use mend_geometry::toolpath::{plan_and_verify, ToolpathConfig};
 
 fn rs274() -> Option<PathBuf> {
-    let path = std::env::var_os("PATH")?;
-    let found = std::env::split_paths(&path)
-        .map(|dir| dir.join("rs274"))
-        .find(|p| p.is_file());
-    if found.is_none() {
-        if std::env::var_os("CI").is_some() {
-            panic!("rs274 not on PATH; CI must install it: apt-get install -y linuxcnc-uspace");
-        }
-        println!("SKIPPED: rs274 not installed (apt-get install linuxcnc-uspace)");
-    }
-    found
+    mendcell_test_support::program_on_path("rs274", "apt-get install linuxcnc-uspace")
 }
 
 /// Two rs274 processes at once can crash one (see gcode_rs274.rs).

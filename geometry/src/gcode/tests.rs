@@ -793,27 +793,8 @@ proptest! {
 
 // ---------------------------------------------------------------- shared programs
 
-/// `MENDCELL_SHARED_DATA`, else `<repo>/../shared/data`. None (after a
-/// "SKIPPED" note) when absent outside CI.
 fn shared_gcode_dir() -> Option<PathBuf> {
-    let root = std::env::var_os("MENDCELL_SHARED_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data"));
-    let dir = root.join("gcode");
-    if dir.is_dir() {
-        return Some(dir);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!(
-            "shared data not found at {}; set MENDCELL_SHARED_DATA",
-            dir.display()
-        );
-    }
-    println!(
-        "SKIPPED: shared G-code programs not found at {} (set MENDCELL_SHARED_DATA)",
-        dir.display()
-    );
-    None
+    mendcell_test_support::shared_data_subdir("gcode")
 }
 
 fn read_shared(dir: &std::path::Path, name: &str) -> String {

@@ -13,7 +13,7 @@ pub fn schema_dir() -> Option<&'static Path> {
         let candidates = [
             std::env::var_os("MENDCELL_SHARED_MTCONNECT").map(PathBuf::from),
             std::env::var_os("MENDCELL_SHARED_DATA").map(|d| PathBuf::from(d).join("../mtconnect")),
-            Some(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/mtconnect")),
+            mendcell_test_support::beside_an_ancestor("shared/mtconnect"),
         ];
         let found = candidates
             .into_iter()
