@@ -10,12 +10,10 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use futures_util::future::BoxFuture;
-use mendcell::app::Application;
-use mendcell::auth::{new_secret, Role};
 use mendcell::events::CellEvent;
 use mendcell::hardware::{AxesPosition, CellSnapshot, MotionState, MotionStatus, TorchStatus};
 use mendcell::jobs::runner::{NewArtifact, StepError};
-use mendcell::jobs::{Runner, ScriptedExecutor, StepContext, StepExecutor, StepOutput};
+use mendcell::jobs::{ScriptedExecutor, StepContext, StepExecutor, StepOutput};
 use mendcell::Settings;
 use serde_json::Value;
 
@@ -24,15 +22,15 @@ use common::TETRA_STL;
 
 // ---------------------------------------------------------------- harness
 
-struct App {
-    base: String,
-    client: reqwest::Client,
-    admin: String,
-    operator: String,
-    viewer: String,
-    runner: Runner,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    handle: Option<tokio::task::JoinHandle<()>>,
+/// The daemon with the common harness (tokens for every role), plus the
+/// plant-facing requests below.
+struct App(common::TestApp);
+
+impl std::ops::Deref for App {
+    type Target = common::TestApp;
+    fn deref(&self) -> &common::TestApp {
+        &self.0
+    }
 }
 
 async fn spawn(
@@ -42,53 +40,12 @@ async fn spawn(
 ) -> App {
     let mut settings = common::settings(data_dir);
     tweak(&mut settings);
-    let app = Application::build(settings, executor)
-        .await
-        .expect("the daemon starts");
-    let port = app.port();
-    let runner = app.runner();
-    let mut tokens = Vec::new();
-    for role in [Role::Admin, Role::Operator, Role::Viewer] {
-        let (secret, hash) = new_secret().unwrap();
-        runner
-            .store()
-            .add_token(&format!("plant-{role}"), role.as_str(), &hash)
-            .await
-            .unwrap();
-        tokens.push(secret);
-    }
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let handle = tokio::spawn(async move {
-        app.run_until_stopped(async {
-            let _ = stopped.await;
-        })
-        .await
-        .expect("the daemon stops cleanly");
-    });
-    App {
-        base: format!("http://127.0.0.1:{port}"),
-        client: reqwest::Client::new(),
-        admin: tokens[0].clone(),
-        operator: tokens[1].clone(),
-        viewer: tokens[2].clone(),
-        runner,
-        stop: Some(stop),
-        handle: Some(handle),
-    }
+    App(common::spawn_app_with_executor(settings, executor).await)
 }
 
 impl App {
-    fn url(&self, path: &str) -> String {
-        format!("{}{path}", self.base)
-    }
-
-    async fn stop(mut self) {
-        if let Some(stop) = self.stop.take() {
-            let _ = stop.send(());
-        }
-        if let Some(handle) = self.handle.take() {
-            handle.await.unwrap();
-        }
+    async fn stop(self) {
+        self.0.stop().await
     }
 
     /// GET without a token: (status, content type, body).

@@ -269,24 +269,6 @@ impl StepExecutor for ScriptedExecutor {
     }
 }
 
-/// The executor `mendcell serve` uses until the geometry and hardware steps
-/// exist (issues #3, #4, #7): every step fails and says so.
-pub struct NotBuiltExecutor;
-
-impl StepExecutor for NotBuiltExecutor {
-    fn run(&self, ctx: StepContext) -> BoxFuture<'static, Result<StepOutput, StepError>> {
-        Box::pin(async move {
-            Err(StepError(format!(
-                "step `{}` is not available in this build yet (issues #3, #4, #7); abort the job",
-                ctx.step
-            )))
-        })
-    }
-    fn stop_hardware(&self) -> BoxFuture<'static, ()> {
-        Box::pin(async {})
-    }
-}
-
 struct Running {
     attempt: u64,
     task: tokio::task::AbortHandle,
