@@ -306,43 +306,10 @@ impl Store {
         let _guard = self.write.lock().await;
         let at = now();
         let mut tx = self.pool.begin().await?;
-        let row = sqlx::query(
-            "INSERT INTO jobs (name, parameters, created_by, created_at, cell_id) \
-             VALUES ($1, $2, $3, $4, $5) RETURNING id",
-        )
-        .bind(name)
-        .bind(parameters.to_string())
-        .bind(who)
-        .bind(&at)
-        .bind(&*self.cell)
-        .fetch_one(&mut *tx)
-        .await?;
-        let job_id: i64 = row.try_get("id")?;
-        let transition = insert_transition(
-            &mut tx,
-            job_id,
-            "",
-            State::Created,
-            &NewTransition {
-                event: "create",
-                who,
-                why: "job created",
-                parameters: parameters.clone(),
-                artifacts: std::slice::from_ref(nominal),
-            },
-            &at,
-        )
-        .await?;
+        let (job, transition) = self
+            .insert_new_job(&mut tx, name, parameters, who, nominal, &at)
+            .await?;
         tx.commit().await?;
-        let job = JobRecord {
-            id: job_id,
-            name: name.to_owned(),
-            state: State::Created,
-            parameters: parameters.clone(),
-            created_by: who.to_owned(),
-            created_at: at,
-            cell_id: self.cell.to_string(),
-        };
         Ok((job, transition))
     }
 
@@ -609,6 +576,58 @@ impl Store {
         .await?;
         row.map(|r| Ok((r.try_get("name")?, r.try_get("role")?)))
             .transpose()
+    }
+}
+
+impl Store {
+    /// Inserts a job of this cell in `created`, and its creating transition
+    /// (the nominal as its artifact), inside `tx`.
+    async fn insert_new_job(
+        &self,
+        tx: &mut sqlx::Transaction<'_, sqlx::Any>,
+        name: &str,
+        parameters: &serde_json::Value,
+        who: &str,
+        nominal: &ArtifactRef,
+        at: &str,
+    ) -> Result<(JobRecord, TransitionRecord)> {
+        let row = sqlx::query(
+            "INSERT INTO jobs (name, parameters, created_by, created_at, cell_id) \
+             VALUES ($1, $2, $3, $4, $5) RETURNING id",
+        )
+        .bind(name)
+        .bind(parameters.to_string())
+        .bind(who)
+        .bind(at)
+        .bind(&*self.cell)
+        .fetch_one(&mut **tx)
+        .await?;
+        let job_id: i64 = row.try_get("id")?;
+        let transition = insert_transition(
+            tx,
+            job_id,
+            "",
+            State::Created,
+            &NewTransition {
+                event: "create",
+                who,
+                why: "job created",
+                parameters: parameters.clone(),
+                artifacts: std::slice::from_ref(nominal),
+            },
+            at,
+        )
+        .await?;
+        let job = JobRecord {
+            id: job_id,
+            name: name.to_owned(),
+            state: State::Created,
+            parameters: parameters.clone(),
+            created_by: who.to_owned(),
+            created_at: at.to_owned(),
+            cell_id: self.cell.to_string(),
+        };
+        Ok((job, transition))
     }
 }
 

@@ -4,11 +4,8 @@
 use sqlx::any::AnyRow;
 use sqlx::Row;
 
-use super::{
-    insert_transition, job_from_row, now, JobRecord, NewTransition, Result, Store, StoreError,
-    JOB_COLUMNS,
-};
-use crate::jobs::state::{ArtifactRef, State};
+use super::{job_from_row, now, JobRecord, Result, Store, StoreError, JOB_COLUMNS};
+use crate::jobs::state::ArtifactRef;
 
 /// A registered webhook (the secret is only returned at registration).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
@@ -140,35 +137,12 @@ impl Store {
             return Ok(Idempotent::Replayed(id));
         }
         let at = now();
-        let attempt: Result<i64> = async {
+        let attempt: Result<JobRecord> = async {
             let mut tx = self.pool.begin().await?;
-            let row = sqlx::query(
-                "INSERT INTO jobs (name, parameters, created_by, created_at, cell_id) \
-                 VALUES ($1, $2, $3, $4, $5) RETURNING id",
-            )
-            .bind(name)
-            .bind(parameters.to_string())
-            .bind(who)
-            .bind(&at)
-            .bind(&*self.cell)
-            .fetch_one(&mut *tx)
-            .await?;
-            let job_id: i64 = row.try_get("id")?;
-            insert_transition(
-                &mut tx,
-                job_id,
-                "",
-                State::Created,
-                &NewTransition {
-                    event: "create",
-                    who,
-                    why: "job created",
-                    parameters: parameters.clone(),
-                    artifacts: std::slice::from_ref(nominal),
-                },
-                &at,
-            )
-            .await?;
+            let (job, _) = self
+                .insert_new_job(&mut tx, name, parameters, who, nominal, &at)
+                .await?;
+            let job_id = job.id;
             sqlx::query(
                 "INSERT INTO idempotency_keys (cell_id, created_by, idem_key, fingerprint, job_id, created_at) \
                  VALUES ($1, $2, $3, $4, $5, $6)",
@@ -182,19 +156,11 @@ impl Store {
             .execute(&mut *tx)
             .await?;
             tx.commit().await?;
-            Ok(job_id)
+            Ok(job)
         }
         .await;
         match attempt {
-            Ok(job_id) => Ok(Idempotent::Created(JobRecord {
-                id: job_id,
-                name: name.to_owned(),
-                state: State::Created,
-                parameters: parameters.clone(),
-                created_by: who.to_owned(),
-                created_at: at,
-                cell_id: self.cell.to_string(),
-            })),
+            Ok(job) => Ok(Idempotent::Created(job)),
             // Another daemon on the same database won the race for the key.
             Err(e) => match self.idempotent_lookup(who, key, fingerprint).await? {
                 Some(id) => Ok(Idempotent::Replayed(id)),
