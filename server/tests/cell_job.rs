@@ -8,9 +8,9 @@ mod common;
 
 use std::time::{Duration, Instant};
 
+use common::cell::CellClient;
 use common::mtconnect::{header_attr, validate, values_of};
 
-use mend_geometry::io::{self, StlFormat};
 use mendcell::auth::{new_secret, Role};
 use mendcell::Settings;
 use serde_json::Value;
@@ -43,101 +43,12 @@ pub fn fast_cell_settings(data_dir: &std::path::Path) -> Settings {
     s
 }
 
-struct Client {
-    host: String,
-    base: String,
-    token: String,
-    http: reqwest::Client,
-}
-
-impl Client {
-    async fn get(&self, path: &str) -> Value {
-        self.http
-            .get(format!("{}{path}", self.base))
-            .bearer_auth(&self.token)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap()
-    }
-    async fn text(&self, path: &str) -> String {
-        self.http
-            .get(format!("{}{path}", self.base))
-            .bearer_auth(&self.token)
-            .send()
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap()
-    }
-    async fn motion(&self) -> Value {
-        self.get("/api/v1/cell/status").await["snapshot"]["motion"].clone()
-    }
-    /// Waits until the motion state is `want`; returns the motion status.
-    async fn wait_motion(&self, want: &str, limit: Duration) -> Value {
-        let deadline = Instant::now() + limit;
-        loop {
-            let m = self.motion().await;
-            if m["state"] == want {
-                return m;
-            }
-            assert!(Instant::now() < deadline, "motion still {m}, not {want}");
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-    }
-    async fn post(&self, path: &str) -> (u16, Value) {
-        let r = self
-            .http
-            .post(format!("{}{path}", self.base))
-            .bearer_auth(&self.token)
-            .send()
-            .await
-            .unwrap();
-        (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
-    }
-    async fn wait_state(&self, id: i64, want: &str, limit: Duration) -> Value {
-        let deadline = Instant::now() + limit;
-        loop {
-            let job = self.get(&format!("/api/v1/jobs/{id}")).await;
-            let state = job["job"]["state"].as_str().unwrap_or("").to_owned();
-            if state == want {
-                return job;
-            }
-            assert!(
-                !state.starts_with("failed") && !state.starts_with("aborted"),
-                "job {id} is {state} while waiting for {want}: {:#}",
-                job["transitions"]
-            );
-            assert!(
-                Instant::now() < deadline,
-                "job {id} still {state}, not {want}"
-            );
-            tokio::time::sleep(Duration::from_millis(200)).await;
-        }
-    }
-    async fn artifact_json(&self, job: &Value, kind: &str) -> Value {
-        let id = job["artifacts"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .filter(|a| a["kind"] == kind)
-            .map(|a| a["id"].as_i64().unwrap())
-            .max()
-            .unwrap_or_else(|| panic!("no {kind} artifact"));
-        self.get(&format!("/api/v1/jobs/{}/artifacts/{id}", job["job"]["id"]))
-            .await
-    }
-}
-
 /// Starts the daemon on the simulated cell, resets the cell, uploads the
 /// generated die and starts a job on it.
 async fn started_job(
     dir: &std::path::Path,
 ) -> (
-    Client,
+    CellClient,
     i64,
     tokio::sync::oneshot::Sender<()>,
     tokio::task::JoinHandle<Result<(), mendcell::app::ServeError>>,
@@ -153,7 +64,7 @@ async fn started_job(
 async fn created_job(
     settings: Settings,
 ) -> (
-    Client,
+    CellClient,
     i64,
     tokio::sync::oneshot::Sender<()>,
     tokio::task::JoinHandle<Result<(), mendcell::app::ServeError>>,
@@ -170,7 +81,7 @@ async fn created_job(
     let server = tokio::spawn(app.run_until_stopped(async {
         let _ = stopped.await;
     }));
-    let c = Client {
+    let c = CellClient {
         host: format!("127.0.0.1:{port}"),
         base: format!("http://127.0.0.1:{port}"),
         token,
@@ -186,32 +97,7 @@ async fn created_job(
     assert_eq!(code, 200, "{body}");
     assert_eq!(body["snapshot"]["estop"], false);
 
-    let mut stl = Vec::new();
-    io::write_stl(
-        &mut stl,
-        &mend_geometry::synth::PartKind::Die.nominal(),
-        StlFormat::Binary,
-        "die",
-    )
-    .unwrap();
-    let form = reqwest::multipart::Form::new()
-        .part(
-            "nominal",
-            reqwest::multipart::Part::bytes(stl).file_name("die.stl"),
-        )
-        .text("parameters", "{}");
-    let created: Value = c
-        .http
-        .post(format!("{}/api/v1/jobs", c.base))
-        .bearer_auth(&c.token)
-        .multipart(form)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let id = created["job"]["id"].as_i64().unwrap();
+    let id = c.create_die_job().await;
     (c, id, stop, server)
 }
 
@@ -480,7 +366,7 @@ impl Feed {
 /// position moves on the `position` topic while the programs run.
 async fn a_repair_job_runs_from_created_to_printed(settings: Settings) {
     let (c, id, stop, server) = created_job(settings).await;
-    let mut ws = common::connect_ws(&c.host, &c.token, &format!("job:{id},position")).await;
+    let mut ws = c.ws(&format!("job:{id},position")).await;
     let mut feed = Feed::default();
     // What was stored before the subscription (the job's creation) was
     // announced before anyone listened.

@@ -2,6 +2,7 @@
 //! directory, SQLite and a scripted executor.
 #![allow(dead_code)]
 
+pub mod cell;
 pub mod mtconnect;
 
 use std::path::Path;
