@@ -1,10 +1,16 @@
 //! Load benchmark (issue 6): 200 requests/s of mixed REST reads and 50
 //! WebSocket subscribers while a job's geometry steps (align, extract,
 //! prepare: the scan-to-damage pipeline and the strategy, on the daemon's
-//! blocking pool) run on a simulated-cell scan of about 100k points.
+//! blocking pool) run on a simulated-cell scan of about 100k points of the
+//! part (after cleaning; about 2.4M merged points with the fixture plate).
 //! Goal: p99 REST latency ≤ 25 ms, no WebSocket client starved, no error.
 //!
-//! `cargo bench -p mendcell --bench load [-- --seconds 30 --rps 200 --ws 50 --columns 340 --rows 255]`
+//! `cargo bench --workspace --bench load [-- --seconds 30 --rps 200 --ws 50 --columns 1650 --rows 1238]`
+//!
+//! `--latency-report-only` prints the latency figures without holding the
+//! run to the p99 goal (CI runs it so in a debug build, where the figures
+//! say nothing about the product: errors, starved subscribers and a window
+//! without geometry still fail).
 //!
 //! The daemon runs on its own runtime (the worker count of `mendcell serve`),
 //! the load on another, both in this process. Requests are open-loop: each
@@ -17,6 +23,7 @@
 //! status periods) without a message inside the window.
 //!
 //! Exits 1 when the goal is missed or no geometry step ran in the window.
+//! A debug build misses it by design (the daemon's own code unoptimised).
 
 use std::time::{Duration, Instant};
 
@@ -51,6 +58,8 @@ struct Options {
     ws_clients: usize,
     starved_ms: f64,
     goal_p99_ms: f64,
+    /// Print p99 against the goal, but do not fail on it.
+    latency_report_only: bool,
     columns: usize,
     rows: usize,
 }
@@ -81,9 +90,12 @@ fn main() -> anyhow::Result<()> {
         ws_clients: arg("--ws", 50.0)? as usize,
         starved_ms: arg("--starved-ms", 1000.0)?,
         goal_p99_ms: arg("--goal-p99-ms", 25.0)?,
-        // Six views of 340 × 255 pixels: about 107k merged points.
-        columns: arg("--columns", 340.0)? as usize,
-        rows: arg("--rows", 255.0)? as usize,
+        latency_report_only: std::env::args().any(|a| a == "--latency-report-only"),
+        // Six views of 1650 × 1238 pixels (a PhoXi M frame is 2064 × 1544):
+        // about 100k points of the part once the plate and outliers are
+        // cleaned away (1400 × 1050 gave 72k of 1.72M merged).
+        columns: arg("--columns", 1650.0)? as usize,
+        rows: arg("--rows", 1238.0)? as usize,
     };
     // The daemon's runtime, as `mendcell serve` builds it.
     let daemon = tokio::runtime::Builder::new_multi_thread()
@@ -614,11 +626,21 @@ fn report(options: &Options, run: &Run) -> bool {
         println!("  dropped: {d}");
     }
     let geometry_ran = geometry_s > 0.5 * window_s && window_s > 1.0;
-    let met = p99 <= options.goal_p99_ms && errors.is_empty() && starved == 0;
+    let latency_met = p99 <= options.goal_p99_ms;
+    let met = (latency_met || options.latency_report_only) && errors.is_empty() && starved == 0;
     println!(
-        "goal (p99 ≤ {} ms, no error, no subscriber starved): {}{}",
+        "goal (p99 ≤ {} ms, no error, no subscriber starved): {}{}{}",
         options.goal_p99_ms,
         if met { "met" } else { "MISSED" },
+        if options.latency_report_only {
+            if latency_met {
+                " (p99 within the goal; --latency-report-only)"
+            } else {
+                " (p99 over the goal, not held to it: --latency-report-only)"
+            }
+        } else {
+            ""
+        },
         if geometry_ran {
             ""
         } else {
