@@ -1,13 +1,16 @@
 //! The scan-to-damage sequence with real meshes no one here wrote as the
 //! nominal (issue 3, "Test data": "the real meshes in ../shared/data"): the
-//! SolidWorks angle block and idler riser from trimesh (and the pyvista hex
-//! nut, which does not pass yet), all closed once welded. Each is damaged at the flat face with the most room, posed on
-//! the plate at an arbitrary yaw and tilt, scanned with the synth scanner
-//! model (σ = 0.3 mm, grazing dropout, 0.5% reflections, the dark plate),
-//! merged, and run through `pipeline::scan_to_damage` with no initial guess.
-//! Bars as for the generated parts: placement ≤ 0.03 mm, rotation ≤ 0.05°
-//! (the block; the nut's 6-fold symmetry leaves its turn undefined),
-//! recall ≥ 99%, precision ≥ 95%, one region.
+//! SolidWorks angle block and idler riser from trimesh and the pyvista nut,
+//! all closed once welded. Each is damaged at the flat face with the most
+//! room, posed on the plate at an arbitrary yaw and tilt, scanned with the
+//! synth scanner model (σ = 0.3 mm, grazing dropout, 0.5% reflections, the
+//! dark plate), merged, and run through `pipeline::scan_to_damage` with no
+//! initial guess. Bars as for the generated parts: placement ≤ 0.03 mm,
+//! rotation ≤ 0.05°, recall ≥ 99%, precision ≥ 95%, one region. The nut is
+//! the hard one for the alignment: its outline is an octagon (its turns by
+//! 45° score within 4% of each other on 3 mm voxels), but its 1,046-triangle
+//! threaded bore is faceted differently under each turn, so only the true
+//! turn leaves the bore's facets where the scan saw them.
 
 mod common;
 
@@ -105,14 +108,7 @@ fn roomiest_top_site(mesh: &TriMesh) -> (Point3, f64) {
     best.expect("an upward face")
 }
 
-fn check(
-    name: &str,
-    nominal: TriMesh,
-    kind: DamageKind,
-    yaw_deg: f64,
-    tilt_deg: f64,
-    symmetric: bool,
-) {
+fn check(name: &str, nominal: TriMesh, kind: DamageKind, yaw_deg: f64, tilt_deg: f64) {
     let (anchor, clearance) = roomiest_top_site(&nominal);
     let wanted: f64 = match kind {
         DamageKind::Abrasion => 8.0,
@@ -157,27 +153,18 @@ fn check(
         case.result.damage.regions.len()
     );
     assert!(mean <= 0.03, "{name}: mean placement error {mean} mm");
-    if !symmetric {
-        assert!(rot <= 0.05, "{name}: rotation error {rot} deg");
-    }
+    assert!(rot <= 0.05, "{name}: rotation error {rot} deg");
     assert_eq!(case.result.damage.regions.len(), 1, "{name}: regions");
     assert!(recall >= 0.99, "{name}: recall {recall}");
     assert!(precision >= 0.95, "{name}: precision {precision}");
 }
 
 #[test]
-#[ignore = "fails today: the nut aligns (0.017 mm) but 4 regions are found, precision 0.17 \
-            (1567 false points), all on the threaded bore (crests at r 14.3 mm, roots at 18.5 mm): \
-            mean signed distance -0.02 to -0.13 mm, smoothed depth 0.35-0.47 mm, just over \
-            min_region_depth; the cavity's region also grows into the thread. Likely a classifier \
-            defect at sharp concave edges narrower than the 1 mm smoothing: outside a groove a \
-            noisy point is nearer the other flank than its offset, inside it is not, so noise \
-            reads as missing material; issue 3 open item"]
 fn pyvista_hex_nut_with_a_cavity() {
     let Some(data) = shared_data() else { return };
-    // The nut's axis is the file's y; it is already in mm (46 mm across corners).
+    // The nut's axis is the file's y; it is already in mm (50 mm across corners).
     let nut = load(&data.join("meshes/pyvista/nut.ply"), 1.0, Vector3::y());
-    check("nut/cavity", nut, DamageKind::Cavity, 33.0, 5.0, true);
+    check("nut/cavity", nut, DamageKind::Cavity, 33.0, 5.0);
 }
 
 fn angle_block(data: &Path) -> TriMesh {
@@ -199,7 +186,6 @@ fn solidworks_angle_block_with_a_cavity() {
         DamageKind::Cavity,
         212.0,
         -7.0,
-        false,
     );
 }
 
@@ -214,7 +200,6 @@ fn solidworks_angle_block_with_abrasion() {
         DamageKind::Abrasion,
         212.0,
         -7.0,
-        false,
     );
 }
 
@@ -227,12 +212,5 @@ fn solidworks_idler_riser_with_a_cavity() {
         25.4,
         Vector3::z(),
     );
-    check(
-        "idler-riser/cavity",
-        riser,
-        DamageKind::Cavity,
-        141.0,
-        6.0,
-        false,
-    );
+    check("idler-riser/cavity", riser, DamageKind::Cavity, 141.0, 6.0);
 }

@@ -5,11 +5,13 @@
 //! and up to 15% of what is seen damaged. Hypotheses: every yaw step about
 //! the machine z axis (nominal base down) plus the four proper rotations that
 //! map the nominal's principal axes onto the scan's; each is scouted by a
-//! few iterations of coarse ICP on a voxel-thinned scan, the best few carried
-//! on, and the best of those by trimmed residual and inlier share is refined
-//! coarse-to-fine. ICP moves the scan onto samples
-//! of the nominal (whose normals are exact, from the CAD faces) and the
-//! result is inverted; the scan itself is never moved.
+//! few iterations of coarse ICP on a voxel-thinned scan, the best few
+//! distinct ones carried to the end of the coarse stage, and every one of
+//! those that the coarse voxel cannot tell from the best (trimmed residual
+//! and inlier share) is refined at the medium voxel, where the best wins.
+//! ICP moves the scan onto samples of the nominal (whose normals are exact,
+//! from the CAD faces) and the result is inverted; the scan itself is never
+//! moved.
 
 use nalgebra::{Matrix3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion};
 use rayon::prelude::*;
@@ -196,15 +198,19 @@ fn score(result: &IcpResult) -> f64 {
 /// Hypotheses scouted for this many coarse ICP iterations before the
 /// weaker ones are dropped.
 const SCOUT_ITERATIONS: usize = 6;
-/// Hypotheses refined to the end of the coarse stage.
-const KEEP_HYPOTHESES: usize = 4;
+/// Distinct hypotheses refined to the end of the coarse stage. A part whose
+/// outline repeats every 45° (the pyvista nut's octagon) has eight basins
+/// that score alike after scouting, the true one among the worst of them:
+/// all eight must go on for the medium stage to choose.
+const KEEP_HYPOTHESES: usize = 8;
 
 /// The global step: the hypotheses, each scouted by a few iterations of
 /// coarse ICP on the voxel-thinned scan against `coarse_target` (the
 /// nominal's surface at about the coarse voxel's density), the
-/// [`KEEP_HYPOTHESES`] best by trimmed score carried to the end of the
-/// coarse stage, then the best of those refined on the medium-thinned scan
-/// against `medium_target`. Both targets are in Fn with unit normals; they
+/// [`KEEP_HYPOTHESES`] best distinct ones by trimmed score carried to the
+/// end of the coarse stage, then those within [`COARSE_TIE_FACTOR`] of the
+/// best refined on the medium-thinned scan against `medium_target`, and the
+/// best medium result kept. Both targets are in Fn with unit normals; they
 /// need not be the final samples (uniform samples do, and cost nothing).
 /// Returns the medium-stage result, checked against the RMS and inlier
 /// limits.
@@ -246,13 +252,15 @@ pub fn search(
         .into_par_iter()
         .map(|start| icp_point_to_plane(&coarse, &coarse_target_view, start, &scout_icp))
         .collect();
+    // Several starts fall into one basin; keep the best few distinct ones.
     scouted.sort_by(|a, b| score(a).total_cmp(&score(b)));
+    let mut scouted = distinct_poses(scouted, SCOUT_SAME_POSE_MM, SCOUT_SAME_POSE_DEG);
     scouted.truncate(KEEP_HYPOTHESES);
     let rest_icp = IcpConfig {
         max_iterations: coarse_icp.max_iterations.saturating_sub(SCOUT_ITERATIONS),
         ..coarse_icp
     };
-    let best = scouted
+    let coarse_results: Vec<IcpResult> = scouted
         .into_par_iter()
         .map(|scout| {
             if scout.converged {
@@ -267,8 +275,11 @@ pub fn search(
             r.iterations += scout.iterations;
             r
         })
-        .min_by(|a, b| score(a).total_cmp(&score(b)))
-        .ok_or(AlignError::EmptyNominal)?;
+        .collect();
+    let finalists = coarse_ties(coarse_results);
+    if finalists.is_empty() {
+        return Err(AlignError::EmptyNominal);
+    }
 
     let medium_index = PointIndex::new(&medium_target.points);
     let medium_target_view = Target {
@@ -285,13 +296,69 @@ pub fn search(
         rotation_tolerance_rad: 1e-5,
         ..config.icp
     };
-    let mid = icp_point_to_plane(
-        &medium,
-        &medium_target_view,
-        best.target_from_source,
-        &medium_icp,
-    );
-    finish(mid, best.iterations, tried, config)
+    let (mid, coarse_iterations) = finalists
+        .into_par_iter()
+        .map(|coarse_result| {
+            let mid = icp_point_to_plane(
+                &medium,
+                &medium_target_view,
+                coarse_result.target_from_source,
+                &medium_icp,
+            );
+            (mid, coarse_result.iterations)
+        })
+        .min_by(|a, b| score(&a.0).total_cmp(&score(&b.0)))
+        .ok_or(AlignError::EmptyNominal)?;
+    finish(mid, coarse_iterations, tried, config)
+}
+
+/// Coarse results scoring within this factor of the best cannot be told
+/// apart at the coarse voxel: they go on to the medium stage, which decides.
+/// A near-symmetric part needs it: the pyvista nut's octagonal outline
+/// repeats every 45° but its coarsely faceted bore does not. Its eight
+/// turned poses score within 4% of each other at 3 mm voxels (the true one
+/// 6th), and the one taken before this was 90° off: 0.017 mm from the true
+/// surface on average, yet with every thread facet 5–15° off the scanned one
+/// and up to ~0.2 mm away, which the extraction reads as damage (4 false
+/// regions). At the 1 mm voxel the true pose scores best (0.199 against
+/// 0.200–0.202).
+const COARSE_TIE_FACTOR: f64 = 1.25;
+/// Converged coarse results closer than this to a better one are the same
+/// basin (mm, degrees): refining both would find the same pose twice.
+const SAME_POSE_MM: f64 = 0.5;
+const SAME_POSE_DEG: f64 = 0.5;
+/// The same for scouts, which have moved only a few iterations: looser.
+const SCOUT_SAME_POSE_MM: f64 = 2.0;
+const SCOUT_SAME_POSE_DEG: f64 = 2.0;
+
+/// `sorted` (best first) without the results within `mm` and `deg` of a
+/// better one.
+fn distinct_poses(sorted: Vec<IcpResult>, mm: f64, deg: f64) -> Vec<IcpResult> {
+    let mut kept: Vec<IcpResult> = Vec::new();
+    for r in sorted {
+        let same = kept.iter().any(|k| {
+            let diff = k.target_from_source.inverse() * r.target_from_source;
+            diff.translation.vector.norm() < mm && diff.rotation.angle().to_degrees() < deg
+        });
+        if !same {
+            kept.push(r);
+        }
+    }
+    kept
+}
+
+/// The coarse results worth a medium-stage refinement, best first: those
+/// tied with the best, one per distinct pose.
+fn coarse_ties(mut results: Vec<IcpResult>) -> Vec<IcpResult> {
+    results.sort_by(|a, b| score(a).total_cmp(&score(b)));
+    let Some(best) = results.first().map(score).filter(|s| s.is_finite()) else {
+        return results.into_iter().take(1).collect();
+    };
+    let tied: Vec<IcpResult> = results
+        .into_iter()
+        .take_while(|r| score(r) <= COARSE_TIE_FACTOR * best)
+        .collect();
+    distinct_poses(tied, SAME_POSE_MM, SAME_POSE_DEG)
 }
 
 /// Places the nominal in the machine frame from scratch: [`search`] with the
