@@ -190,8 +190,6 @@ fn solidworks_angle_block_with_a_cavity() {
 }
 
 #[test]
-#[ignore = "marginal today: recall 0.9898 (bar 0.99) for a 7.2 mm abrasion 0.7 mm deep; \
-            placement 0.003 mm, rotation 0.021°, precision 1.0 pass; issue 3 open item"]
 fn solidworks_angle_block_with_abrasion() {
     let Some(data) = shared_data() else { return };
     check(

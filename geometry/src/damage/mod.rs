@@ -8,7 +8,9 @@
 //! drops to ~0.05 mm over ~30 neighbours), a steep change of surface normal
 //! seeds damage even where it is still shallow (cavity and fracture walls),
 //! and a region's rim is recovered by growing from confident seeds into
-//! neighbours that are only slightly below the nominal.
+//! neighbours that are only slightly below the nominal or tilted from it,
+//! the tilt judged by the point's own normal or, as steadily as the depth,
+//! by the median over its neighbourhood.
 
 pub mod deviation;
 
@@ -71,8 +73,9 @@ pub struct DamageConfig {
     pub normal_deviation_deg: f64,
     /// …when the smoothed depth is at least this (mm).
     pub normal_seed_depth_mm: f64,
-    /// Regions grow into neighbours whose normal is this far from the
-    /// nominal's (degrees: cavity and fracture walls near the rim)…
+    /// Regions grow into neighbours whose normal, or the median over their
+    /// smoothing neighbourhood, is this far from the nominal's (degrees:
+    /// cavity and fracture walls near the rim, the flanks of an abrasion)…
     pub grow_normal_deviation_deg: f64,
     /// …or whose smoothed depth exceeds this (mm: the shallow rim of abrasion).
     pub grow_depth_mm: f64,
@@ -221,6 +224,29 @@ pub fn extract(
                 .max(if nearest[i].is_some() { -1.0 } else { 1.0 })
         })
         .collect();
+    // The same cue over the neighbourhood: its median. One point's PCA
+    // normal scatters by a few degrees (σ = 0.3 mm over ~0.5 mm of support),
+    // so on the flank of a shallow abrasion, tilted 9–11° from the nominal,
+    // single points read under the growth limit where the smoothed depth is
+    // also just under its own (the angle-block abrasion lost 1% of its
+    // surface that way, a ring 5.8–6.4 mm from its centre). The median is as
+    // steady as the smoothed depth yet, unlike a mean, is not pulled up by a
+    // minority of steep wall neighbours at a cavity's rim.
+    let median_normal_cos: Vec<f64> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let mut around: Vec<f64> = neighbourhoods[i]
+                .iter()
+                .filter(|&&j| usable(j))
+                .map(|&j| normal_cos[j])
+                .collect();
+            if around.is_empty() {
+                return normal_cos[i];
+            }
+            let middle = around.len() / 2;
+            *around.select_nth_unstable_by(middle, f64::total_cmp).1
+        })
+        .collect();
     // Seeds: logistic classification of the smoothed depth, or a steep normal change.
     let cos_limit = config.normal_deviation_deg.to_radians().cos();
     let seed: Vec<bool> = (0..n)
@@ -249,7 +275,8 @@ pub fn extract(
         for j in scan_index.within(&scan.points[i], link) {
             if !damaged[j]
                 && usable(j)
-                && (normal_cos[j] < grow_cos || smoothed[j] > config.grow_depth_mm)
+                && (normal_cos[j].min(median_normal_cos[j]) < grow_cos
+                    || smoothed[j] > config.grow_depth_mm)
             {
                 damaged[j] = true;
                 queue.push_back(j);
@@ -402,6 +429,100 @@ pub fn extract(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A closed box [0, size]² × [0, height], outward faces.
+    fn slab(size: f64, height: f64) -> TriMesh {
+        let p = |x: f64, y: f64, z: f64| Point3::new(x * size, y * size, z * height);
+        let quads = [
+            [p(0., 0., 0.), p(0., 1., 0.), p(1., 1., 0.), p(1., 0., 0.)],
+            [p(0., 0., 1.), p(1., 0., 1.), p(1., 1., 1.), p(0., 1., 1.)],
+            [p(0., 0., 0.), p(1., 0., 0.), p(1., 0., 1.), p(0., 0., 1.)],
+            [p(0., 1., 0.), p(0., 1., 1.), p(1., 1., 1.), p(1., 1., 0.)],
+            [p(0., 0., 0.), p(0., 0., 1.), p(0., 1., 1.), p(0., 1., 0.)],
+            [p(1., 0., 0.), p(1., 1., 0.), p(1., 1., 1.), p(1., 0., 1.)],
+        ];
+        let soup: Vec<[Point3; 3]> = quads
+            .iter()
+            .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
+            .collect();
+        TriMesh::weld(&soup, 0.0).0
+    }
+
+    #[test]
+    fn the_flank_of_a_shallow_dish_is_grown_into_despite_noisy_normals() {
+        use rand::{RngExt, SeedableRng};
+        // A paraboloid dish 0.7 mm deep and 7 mm in radius in the top of a
+        // slab (the shape and size of the synth abrasion): between r ≈ 5.6
+        // and 6.6 mm it is 0.25–0.08 mm deep, under the depth limits, and
+        // tilted 9–11°, over the 7° growth limit, but each point's normal
+        // scatters by up to 4° as a PCA normal of a noisy scan does.
+        let (size, height, depth, radius) = (40.0, 10.0, 0.7, 7.0);
+        let nominal = slab(size, height);
+        let surface = NominalSurface::new(&nominal).expect("closed slab");
+        let samples = crate::cloud::sampling::sample_uniform(&nominal, 200_000, 3);
+        let centre = (size / 2.0, size / 2.0);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (mut points, mut normals, mut true_depth) = (Vec::new(), Vec::new(), Vec::new());
+        let spacing = 0.25;
+        let steps = (24.0 / spacing) as usize;
+        for i in 0..=steps {
+            for j in 0..=steps {
+                let (x, y) = (8.0 + i as f64 * spacing, 8.0 + j as f64 * spacing);
+                let (dx, dy) = (x - centre.0, y - centre.1);
+                let r2 = dx * dx + dy * dy;
+                let d = (depth * (1.0 - r2 / (radius * radius))).max(0.0);
+                // Gradient of the depth: the surface z = height − d tilts by it.
+                let g = if d > 0.0 {
+                    -2.0 * depth / (radius * radius)
+                } else {
+                    0.0
+                };
+                let normal = Vector3::new(g * dx, g * dy, 1.0).normalize();
+                let tilt = 4f64.to_radians().tan();
+                let scattered = (normal
+                    + Vector3::new(
+                        rng.random_range(-tilt..tilt),
+                        rng.random_range(-tilt..tilt),
+                        0.0,
+                    ))
+                .normalize();
+                points.push(Point3::new(x, y, height - d));
+                normals.push(scattered);
+                true_depth.push(d);
+            }
+        }
+        let scan = PointCloud {
+            points,
+            normals: Some(normals),
+            ..Default::default()
+        };
+        let damage = extract(
+            &scan,
+            &surface,
+            &Isometry3::identity(),
+            &samples,
+            &DamageConfig::default(),
+        );
+        assert_eq!(damage.regions.len(), 1, "one dish, one region");
+        let missed = (0..scan.len())
+            .filter(|&i| true_depth[i] >= 0.05 && damage.region_of[i].is_none())
+            .count();
+        let dished = true_depth.iter().filter(|&&d| d >= 0.05).count();
+        assert_eq!(
+            missed, 0,
+            "{missed} of {dished} points ≥ 0.05 mm deep missed"
+        );
+        // The rim blurs by no more than the smoothing radius.
+        let beyond = (0..scan.len())
+            .filter(|&i| {
+                let p = scan.points[i];
+                let r = ((p.x - centre.0).powi(2) + (p.y - centre.1).powi(2)).sqrt();
+                r > radius + DamageConfig::default().smoothing_radius_mm
+                    && damage.region_of[i].is_some()
+            })
+            .count();
+        assert_eq!(beyond, 0, "{beyond} points flagged beyond the rim");
+    }
 
     #[test]
     fn signed_distance_is_negative_inside_the_material() {
