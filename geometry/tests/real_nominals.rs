@@ -142,9 +142,10 @@ fn check(name: &str, nominal: TriMesh, kind: DamageKind, yaw_deg: f64, tilt_deg:
 }
 
 #[test]
-fn pyvista_hex_nut_with_a_cavity() {
+fn pyvista_octagonal_nut_with_a_cavity() {
     let Some(data) = shared_data() else { return };
-    // The nut's axis is the file's y; it is already in mm (50 mm across corners).
+    // An octagonal nut with a threaded bore (outline repeats every 45°, the
+    // bore does not); its axis is the file's y; it is already in mm (50 mm across corners).
     let nut = load(&data.join("meshes/pyvista/nut.ply"), 1.0, Vector3::y());
     check("nut/cavity", nut, DamageKind::Cavity, 33.0, 5.0);
 }
