@@ -14,7 +14,10 @@
 use nalgebra::{Matrix3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion};
 use rayon::prelude::*;
 
-use super::icp::{icp_point_to_plane, IcpConfig, IcpResult, Target};
+use super::icp::{
+    icp_point_to_plane, icp_point_to_plane_with_residuals, IcpConfig, IcpResult, ResidualHistogram,
+    Target,
+};
 use crate::cloud::filter::voxel_downsample;
 use crate::cloud::{PointCloud, PointIndex};
 use crate::math::{Isometry3, Point3, Vector3};
@@ -57,7 +60,7 @@ impl Default for AlignConfig {
 }
 
 /// The nominal placed in the machine frame.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Alignment {
     pub machine_from_nominal: Isometry3,
     pub rms_mm: f64,
@@ -65,6 +68,9 @@ pub struct Alignment {
     pub iterations: usize,
     pub converged: bool,
     pub hypotheses: usize,
+    /// The point-to-plane residuals of the last ICP's final
+    /// correspondences (scan points against the nominal samples).
+    pub residuals: ResidualHistogram,
 }
 
 /// Why a scan could not be aligned.
@@ -285,13 +291,13 @@ pub fn search(
         rotation_tolerance_rad: 1e-5,
         ..config.icp
     };
-    let mid = icp_point_to_plane(
+    let (mid, residuals) = icp_point_to_plane_with_residuals(
         &medium,
         &medium_target_view,
         best.target_from_source,
         &medium_icp,
     );
-    finish(mid, best.iterations, tried, config)
+    finish(mid, residuals, best.iterations, tried, config)
 }
 
 /// Places the nominal in the machine frame from scratch: [`search`] with the
@@ -312,13 +318,19 @@ pub fn align(
         normals,
         index: &index,
     };
-    let fine = icp_point_to_plane(
+    let (fine, residuals) = icp_point_to_plane_with_residuals(
         scan,
         &target,
         global.machine_from_nominal.inverse(),
         &config.icp,
     );
-    finish(fine, global.iterations, global.hypotheses, config)
+    finish(
+        fine,
+        residuals,
+        global.iterations,
+        global.hypotheses,
+        config,
+    )
 }
 
 /// Every this-many-th point is used for the first pass of [`refine`].
@@ -362,12 +374,13 @@ pub fn refine(
         start = first.target_from_source;
         iterations = first.iterations;
     }
-    let fine = icp_point_to_plane(&kept, &target, start, &config.icp);
-    finish(fine, iterations, 0, config)
+    let (fine, residuals) = icp_point_to_plane_with_residuals(&kept, &target, start, &config.icp);
+    finish(fine, residuals, iterations, 0, config)
 }
 
 fn finish(
     fine: IcpResult,
+    residuals: ResidualHistogram,
     earlier_iterations: usize,
     tried: usize,
     config: &AlignConfig,
@@ -390,5 +403,6 @@ fn finish(
         iterations: earlier_iterations + fine.iterations,
         converged: fine.converged,
         hypotheses: tried,
+        residuals,
     })
 }

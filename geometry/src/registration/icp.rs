@@ -7,6 +7,7 @@
 
 use nalgebra::{Matrix6, Translation3, UnitQuaternion, Vector6};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
 use crate::cloud::PointIndex;
 use crate::math::{Isometry3, Point3, Vector3};
@@ -94,6 +95,84 @@ fn correspondences(
         .collect()
 }
 
+/// The point-to-plane residuals of an ICP's final correspondences, binned
+/// for people to look at (the dashboard's residual histogram). A residual is
+/// signed along the target's normal, in mm: positive where the source point
+/// lies outside the target surface, negative inside it (a damaged scan point
+/// sits below the nominal). Bins span ±[`HISTOGRAM_SPAN`] × the final Tukey
+/// scale, so the kernel's cut-off falls on a bin edge and every bin holds
+/// either inliers (non-zero weight) or outliers (zero weight).
+///
+/// `Default` is the empty histogram (no bins): an alignment stored before
+/// the histogram existed reads back with it.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct ResidualHistogram {
+    /// Lower edge of the first bin (mm).
+    pub min_mm: f64,
+    /// Width of every bin (mm).
+    pub bin_width_mm: f64,
+    /// Per bin: correspondences with a non-zero Tukey weight.
+    pub inliers: Vec<u64>,
+    /// Per bin: correspondences the kernel gave zero weight (|r| ≥ scale).
+    pub outliers: Vec<u64>,
+    /// Outlier correspondences below the first bin / above the last.
+    pub below: u64,
+    pub above: u64,
+    /// Source points with no target point within `max_correspondence_mm`.
+    pub unmatched: u64,
+    /// The Tukey scale that separates inliers from outliers (mm).
+    pub scale_mm: f64,
+}
+
+/// The histogram spans ± this many Tukey scales.
+pub const HISTOGRAM_SPAN: f64 = 2.0;
+/// Bins per Tukey scale (the cut-off at ±scale is a bin edge).
+const BINS_PER_SCALE: usize = 10;
+
+impl ResidualHistogram {
+    /// Bins signed residuals (mm; `None`: a point with no correspondence)
+    /// around a Tukey scale `scale_mm`.
+    pub fn from_residuals(
+        residuals: impl IntoIterator<Item = Option<f64>>,
+        scale_mm: f64,
+    ) -> ResidualHistogram {
+        let half_bins = (HISTOGRAM_SPAN * BINS_PER_SCALE as f64) as usize;
+        let bin_width_mm = scale_mm / BINS_PER_SCALE as f64;
+        let mut h = ResidualHistogram {
+            min_mm: -(half_bins as f64) * bin_width_mm,
+            bin_width_mm,
+            inliers: vec![0; 2 * half_bins],
+            outliers: vec![0; 2 * half_bins],
+            below: 0,
+            above: 0,
+            unmatched: 0,
+            scale_mm,
+        };
+        for residual in residuals {
+            let Some(r) = residual else {
+                h.unmatched += 1;
+                continue;
+            };
+            let bin = ((r - h.min_mm) / bin_width_mm).floor();
+            if !(bin >= 0.0) {
+                h.below += 1;
+            } else if bin >= h.inliers.len() as f64 {
+                h.above += 1;
+            } else if tukey_weight(r, scale_mm) > 0.0 {
+                h.inliers[bin as usize] += 1;
+            } else {
+                h.outliers[bin as usize] += 1;
+            }
+        }
+        h
+    }
+
+    /// Correspondences counted (matched points), inliers and outliers.
+    pub fn matched(&self) -> u64 {
+        self.inliers.iter().chain(&self.outliers).sum::<u64>() + self.below + self.above
+    }
+}
+
 /// Aligns `source` onto `target` starting from `initial` (target_from_source).
 pub fn icp_point_to_plane(
     source: &[Point3],
@@ -101,6 +180,33 @@ pub fn icp_point_to_plane(
     initial: Isometry3,
     config: &IcpConfig,
 ) -> IcpResult {
+    run(source, target, initial, config).0
+}
+
+/// [`icp_point_to_plane`], with the residuals of its final correspondences.
+pub fn icp_point_to_plane_with_residuals(
+    source: &[Point3],
+    target: &Target,
+    initial: Isometry3,
+    config: &IcpConfig,
+) -> (IcpResult, ResidualHistogram) {
+    let (result, pairs) = run(source, target, initial, config);
+    let histogram = ResidualHistogram::from_residuals(
+        pairs.iter().map(|p| p.map(|(_, r, _)| r)),
+        result.scale_mm,
+    );
+    (result, histogram)
+}
+
+type Pairs = Vec<Option<(Point3, f64, Vector3)>>;
+
+/// The ICP loop; also returns the final correspondences.
+fn run(
+    source: &[Point3],
+    target: &Target,
+    initial: Isometry3,
+    config: &IcpConfig,
+) -> (IcpResult, Pairs) {
     let mut pose = initial;
     let mut scale = config.tukey_scale_mm;
     let mut iterations = 0;
@@ -163,7 +269,7 @@ pub fn icp_point_to_plane(
         .flatten()
         .filter(|&&(_, r, _)| tukey_weight(r, scale) > 0.0)
         .fold((0.0, 0usize), |(s, k), &(_, r, _)| (s + r * r, k + 1));
-    IcpResult {
+    let result = IcpResult {
         target_from_source: pose,
         rms_mm: if inliers > 0 {
             (sum_sq / inliers as f64).sqrt()
@@ -178,7 +284,8 @@ pub fn icp_point_to_plane(
         iterations,
         converged,
         scale_mm: scale,
-    }
+    };
+    (result, pairs)
 }
 
 #[cfg(test)]
@@ -252,5 +359,61 @@ mod tests {
             result.inlier_fraction > 0.95 && result.inlier_fraction < 1.0,
             "the dent is an outlier: {result:?}"
         );
+    }
+
+    #[test]
+    fn the_residual_histogram_counts_every_point_and_puts_a_dent_among_the_outliers_below() {
+        let (points, normals) = box_surface(0.5);
+        let index = PointIndex::new(&points);
+        let target = Target {
+            points: &points,
+            normals: &normals,
+            index: &index,
+        };
+        // A 1 mm dent in the top face, a 0.01 mm ripple elsewhere, and one
+        // point 50 mm away that no target point is near.
+        let mut dented = 0;
+        let mut source: Vec<Point3> = points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let mut q = *p + normals[i] * (0.01 * ((i % 3) as f64 - 1.0));
+                if (p.z - 10.0).abs() < 1e-9 && (p - Point3::new(15.0, 10.0, 10.0)).norm() < 4.0 {
+                    q.z = p.z - 1.0;
+                    dented += 1;
+                }
+                q
+            })
+            .collect();
+        source.push(Point3::new(15.0, 10.0, 60.0));
+        let (result, h) = icp_point_to_plane_with_residuals(
+            &source,
+            &target,
+            Isometry3::identity(),
+            &IcpConfig::default(),
+        );
+        assert_eq!(h.inliers.len(), h.outliers.len());
+        assert_eq!(h.unmatched, 1, "the far point has no correspondence");
+        assert_eq!(h.matched() + h.unmatched, source.len() as u64);
+        let inliers: u64 = h.inliers.iter().sum();
+        let expected = (result.inlier_fraction * source.len() as f64).round() as u64;
+        assert_eq!(inliers, expected, "{h:?}");
+        // The dent lies 1 mm inside the nominal: far beyond the adaptive
+        // scale (the ripple is 0.01 mm), so rejected, on the negative side.
+        assert!(h.scale_mm < 0.5, "{h:?}");
+        let centre = |i: usize| h.min_mm + (i as f64 + 0.5) * h.bin_width_mm;
+        let outliers_below: u64 = h.below
+            + (0..h.outliers.len())
+                .filter(|&i| centre(i) < 0.0)
+                .map(|i| h.outliers[i])
+                .sum::<u64>();
+        assert!(outliers_below >= dented, "{dented} dented points, {h:?}");
+        // Every inlier bin lies within the kernel's cut-off.
+        for (i, &n) in h.inliers.iter().enumerate() {
+            if n > 0 {
+                assert!(centre(i).abs() < h.scale_mm, "inliers in bin {i}: {h:?}");
+            }
+        }
+        assert!((h.min_mm + HISTOGRAM_SPAN * h.scale_mm).abs() < 1e-12);
     }
 }

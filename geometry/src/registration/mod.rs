@@ -6,4 +6,7 @@ pub mod icp;
 pub mod merge;
 
 pub use global::{align, refine, search, AlignConfig, AlignError, Alignment};
-pub use icp::{icp_point_to_plane, IcpConfig, IcpResult, Target};
+pub use icp::{
+    icp_point_to_plane, icp_point_to_plane_with_residuals, IcpConfig, IcpResult, ResidualHistogram,
+    Target,
+};
