@@ -328,18 +328,26 @@ fn make(step: Step, ctx: &StepContext, points: usize) -> Result<Vec<NewArtifact>
             vec![art("merged_scan", "merged.ply", ply)]
         }
         Step::Align => {
-            let residuals: Vec<f64> = (0..4000)
-                .map(|_| (noise.next() + noise.next() + noise.next()) * 0.012)
+            // Residuals as ICP leaves them: scan noise about the surface,
+            // the dent's points far below it (outliers of the kernel), a
+            // few stray points without a correspondence.
+            let residuals: Vec<Option<f64>> = (0..4000)
+                .map(|i| match i % 100 {
+                    0..=2 => Some(-dent.depth * (0.3 + 0.2 * (noise.next() + 1.0))),
+                    3 => None,
+                    _ => Some((noise.next() + noise.next() + noise.next()) * 0.012),
+                })
                 .collect();
+            let histogram =
+                mend_geometry::registration::ResidualHistogram::from_residuals(residuals, 0.06);
             let rows: Vec<Vec<f64>> = (0..4)
                 .map(|r| (0..4).map(|c| m[(r, c)]).collect())
                 .collect();
             let removed = PI * dent.radius.powi(2) * dent.depth / 2.0;
-            // The layout of `mendcell repair`'s report.json, plus per-point
-            // residuals (which the real report does not carry yet).
+            // The layout of `mendcell repair`'s report.json.
             let report = serde_json::json!({
                 "machine_from_nominal": rows,
-                "alignment": { "rms_mm": 0.012, "inlier_fraction": 0.97, "iterations": 23, "converged": true, "residuals_mm": residuals },
+                "alignment": { "rms_mm": 0.012, "inlier_fraction": 0.97, "iterations": 23, "converged": true, "residuals": histogram },
                 "damage": { "regions": [{ "id": 0, "volume_mm3": removed, "max_depth_mm": dent.depth }] },
                 "volumes": { "prepared_mm3": removed * 1.8, "deposit_mm3": removed * 2.1 },
             });

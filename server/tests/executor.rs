@@ -102,8 +102,21 @@ async fn wait_for_state(app: &common::TestApp, id: i64, prefix: &str, secs: u64)
     }
 }
 
+/// The layer heights of a deposit program, from its per-layer comments
+/// ("(layer 2 of 5: beads 10.800 to 11.300)").
+fn layer_heights(deposit_nc: &str) -> Vec<f64> {
+    deposit_nc
+        .lines()
+        .filter_map(|l| {
+            let beads = l.split_once(": beads ")?.1;
+            let (bottom, top) = beads.trim_end_matches(')').split_once(" to ")?;
+            Some(top.trim().parse::<f64>().ok()? - bottom.trim().parse::<f64>().ok()?)
+        })
+        .collect()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn scan_align_extract_run_on_the_cell_and_store_their_artifacts() {
+async fn scan_align_extract_prepare_run_on_the_cell_with_the_jobs_parameters() {
     let part = standard_case(PartKind::Die, DamageCase::One(DamageKind::Cavity)).unwrap();
     let scene = default_scene(part);
     let mut stl = Vec::new();
@@ -117,10 +130,14 @@ async fn scan_align_extract_run_on_the_cell_and_store_their_artifacts() {
     let dir = tempfile::tempdir().unwrap();
     let mut settings = common::settings(dir.path());
     settings.server.max_upload_mb = 16;
+    // The job asks for 0.5 mm layers; config.toml says 0.8 mm.
+    settings.toolpath.deposit.layer_height_mm = 0.8;
     let executor = Arc::new(CellExecutor::new(Arc::new(settings.clone()), cell.clone()));
     let app = common::spawn_app_with_executor(settings, executor).await;
 
-    let (status, body) = app.upload(&app.operator, stl, "{}").await;
+    let (status, body) = app
+        .upload(&app.operator, stl, r#"{"layer_height_mm": 0.5}"#)
+        .await;
     assert_eq!(status, 201, "{body}");
     let id = body["job"]["id"].as_i64().unwrap();
     let (status, body) = app
@@ -161,5 +178,68 @@ async fn scan_align_extract_run_on_the_cell_and_store_their_artifacts() {
     assert!(placement < 0.05, "placement error {placement} mm");
     let regions = report["damage"]["regions"].as_array().unwrap();
     assert_eq!(regions.len(), 1, "one cavity, one region: {regions:#?}");
+
+    // The alignment stores the residual histogram of its final ICP: every
+    // point of the second pass (the damage left out) counted, the inliers
+    // as many as its inlier fraction says, all within the kernel's cut-off.
+    let alignment_id = artifacts.iter().find(|a| a["kind"] == "alignment").unwrap()["id"]
+        .as_i64()
+        .unwrap();
+    let (_, alignment) = app
+        .get(
+            &format!("/api/v1/jobs/{id}/artifacts/{alignment_id}"),
+            &app.operator,
+        )
+        .await;
+    let fin = &alignment["final"];
+    let h: mend_geometry::registration::ResidualHistogram =
+        serde_json::from_value(fin["residuals"].clone()).expect("final.residuals is a histogram");
+    assert!(!h.inliers.is_empty() && h.bin_width_mm > 0.0, "{h:?}");
+    let inliers: u64 = h.inliers.iter().sum();
+    let points = h.matched() + h.unmatched;
+    let fraction = fin["inlier_fraction"].as_f64().unwrap();
+    assert!(
+        (inliers as f64 / points as f64 - fraction).abs() < 1e-9,
+        "{inliers} of {points} inliers, fraction {fraction}"
+    );
+    for (i, &n) in h.inliers.iter().enumerate() {
+        let centre = h.min_mm + (i as f64 + 0.5) * h.bin_width_mm;
+        assert!(
+            n == 0 || centre.abs() < h.scale_mm,
+            "inliers in bin {i}: {h:?}"
+        );
+    }
+    assert_eq!(
+        report["alignment"]["residuals"], fin["residuals"],
+        "report.json carries the same histogram"
+    );
+
+    // The prepare step planned the deposit with the job's layer height,
+    // not config.toml's.
+    let deposit_id = artifacts
+        .iter()
+        .find(|a| a["kind"] == "deposit_program")
+        .unwrap()["id"]
+        .as_i64()
+        .unwrap();
+    let deposit_nc = app
+        .client
+        .get(app.url(&format!("/api/v1/jobs/{id}/artifacts/{deposit_id}")))
+        .bearer_auth(&app.operator)
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let heights = layer_heights(&deposit_nc);
+    assert!(
+        !heights.is_empty(),
+        "no layers in deposit.nc:\n{deposit_nc}"
+    );
+    for h in &heights {
+        assert!((h - 0.5).abs() < 1e-3, "a layer {h} mm thick: {heights:?}");
+    }
+    assert!(deposit_nc.contains("(PTA: layer 0.5 "), "{deposit_nc}");
     app.stop().await;
 }

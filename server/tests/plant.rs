@@ -660,11 +660,11 @@ async fn an_idempotency_key_never_makes_a_second_job() {
     let dir = tempfile::tempdir().unwrap();
     let app = Arc::new(spawn(dir.path(), Arc::new(ScriptedExecutor::new()), |_| {}).await);
     let (status, first) = app
-        .upload(Some("mes-order-4711"), r#"{"tolerance_mm": 0.1}"#)
+        .upload(Some("mes-order-4711"), r#"{"layer_height_mm": 0.6}"#)
         .await;
     assert_eq!(status, 201, "{first}");
     let (status, again) = app
-        .upload(Some("mes-order-4711"), r#"{"tolerance_mm": 0.1}"#)
+        .upload(Some("mes-order-4711"), r#"{"layer_height_mm": 0.6}"#)
         .await;
     assert_eq!(status, 200, "a retry answers the first job: {again}");
     assert_eq!(again["job"]["id"], first["job"]["id"]);
@@ -688,7 +688,7 @@ async fn an_idempotency_key_never_makes_a_second_job() {
     assert_eq!(ids.len(), 1, "one job for one key: {ids:?}");
 
     let (status, body) = app
-        .upload(Some("mes-order-4711"), r#"{"tolerance_mm": 0.2}"#)
+        .upload(Some("mes-order-4711"), r#"{"layer_height_mm": 0.7}"#)
         .await;
     assert_eq!(status, 422, "a key reused for another request: {body}");
     assert!(body["error"]["message"]

@@ -374,6 +374,8 @@ pub fn report_json(
             "converged": a.converged,
             "hypotheses": result.first_alignment.hypotheses,
             "first_pass_rms_mm": result.first_alignment.rms_mm,
+            // Signed point-to-plane residuals of the final ICP (mm), binned.
+            "residuals": a.residuals,
         },
         "clean": {
             "input_points": c.input, "after_crop": c.after_crop, "after_colour": c.after_colour,

@@ -13,6 +13,7 @@
 //! `rescan_machined`, `deviation_machined`, `deviation_machined_cloud`,
 //! `rescan_printed`, `deviation_printed`, `deviation_printed_cloud`.
 
+pub mod parameters;
 mod steps;
 
 use std::sync::Arc;

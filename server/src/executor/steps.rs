@@ -269,6 +269,10 @@ fn alignment_json(a: &Alignment) -> serde_json::Value {
         "iterations": a.iterations,
         "converged": a.converged,
         "hypotheses": a.hypotheses,
+        // The dashboard's residual histogram: signed point-to-plane
+        // residuals (mm) of the final ICP correspondences, inliers and
+        // outliers of the Tukey kernel counted apart.
+        "residuals": a.residuals,
     })
 }
 
@@ -285,6 +289,8 @@ fn alignment_from_json(v: &serde_json::Value) -> anyhow::Result<Alignment> {
         iterations: v["iterations"].as_u64().unwrap_or(0) as usize,
         converged: v["converged"].as_bool().unwrap_or(false),
         hypotheses: v["hypotheses"].as_u64().unwrap_or(0) as usize,
+        // An alignment.json from before the histogram reads as empty.
+        residuals: serde_json::from_value(v["residuals"].clone()).unwrap_or_default(),
     })
 }
 
@@ -475,6 +481,11 @@ pub async fn prepare(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
     if stored.regions.is_empty() {
         bail!("the extraction found no damage; there is nothing to repair (abort the job)");
     }
+    // The job's own parameters (tool, clearance angle, layers, beads…)
+    // replace config.toml's for this job's cut and programs.
+    let settings = &super::parameters::job_settings(settings, &ctx.parameters).map_err(|e| {
+        anyhow!("the job's parameters cannot be used: {e}; abort this job and create it again with valid parameters")
+    })?;
     let config = settings.strategy.config(&settings.table);
     let toolpath_config =
         crate::toolpath_settings::toolpath_config(settings, &format!("job-{}", ctx.job_id));

@@ -32,7 +32,9 @@ pub struct CreateJobForm {
     /// The nominal CAD model, STL (ASCII or binary), mm.
     #[schema(value_type = String, format = Binary)]
     nominal: Vec<u8>,
-    /// JSON object of job parameters (default `{}`).
+    /// JSON object of job parameters (default `{}`): keys and ranges as
+    /// `GET /api/v1/job-parameters` lists them; each replaces one
+    /// config.toml value for this job.
     parameters: Option<String>,
     /// A name for people (default: the uploaded file name).
     name: Option<String>,
@@ -81,7 +83,7 @@ fn multipart_error(e: axum::extract::multipart::MultipartError) -> ApiError {
         (status = 400, description = "not a multipart upload", body = ErrorBody),
         (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
         (status = 413, description = "larger than server.max_upload_mb", body = ErrorBody),
-        (status = 422, description = "the STL or the parameters are invalid", body = ErrorBody)))]
+        (status = 422, description = "the STL or the parameters are invalid (the message names the parameter and its range)", body = ErrorBody)))]
 pub async fn create_job(
     State(state): State<AppState>,
     caller: Caller,
@@ -122,6 +124,9 @@ pub async fn create_job(
             }
         }
     }
+    // Checked before anything is stored: a refused job leaves nothing behind.
+    crate::executor::parameters::job_settings(&state.settings, &parameters)
+        .map_err(|e| ApiError::invalid(e.to_string()))?;
     let Some((file_name, bytes)) = nominal else {
         return Err(ApiError::invalid(
             "the form has no `nominal` file (the part's STL)",
@@ -163,6 +168,19 @@ pub async fn create_job(
         .await?;
     runner.announce(CellEvent::JobCreated { job: job.clone() });
     Ok((StatusCode::CREATED, Json(detail(&state, job.id).await?)))
+}
+
+/// The parameters a job may carry, with their units, ranges and the value
+/// config.toml gives each (what a job without it runs with).
+#[utoipa::path(get, path = "/api/v1/job-parameters", tag = "jobs",
+    responses((status = 200, body = [crate::executor::parameters::JobParameterDefault]),
+        (status = 401, body = ErrorBody)))]
+pub async fn job_parameters(
+    State(state): State<AppState>,
+    caller: Caller,
+) -> Result<Json<Vec<crate::executor::parameters::JobParameterDefault>>, ApiError> {
+    caller.require(Role::Viewer)?;
+    Ok(Json(crate::executor::parameters::defaults(&state.settings)))
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]

@@ -61,6 +61,7 @@ fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
         ("POST", "/api/v1/login", post(auth::login)),
         ("GET", "/api/v1/jobs", get(jobs::list_jobs)),
         ("POST", "/api/v1/jobs", post(jobs::create_job)),
+        ("GET", "/api/v1/job-parameters", get(jobs::job_parameters)),
         ("GET", "/api/v1/jobs/{id}", get(jobs::get_job)),
         ("POST", "/api/v1/jobs/{id}/{action}", post(jobs::job_action)),
         (

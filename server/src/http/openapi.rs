@@ -13,6 +13,7 @@ use super::{admin, auth, display, events, fleet, jobs, metrics, mtconnect, repor
         super::openapi_json,
         auth::login,
         jobs::create_job,
+        jobs::job_parameters,
         jobs::list_jobs,
         jobs::get_job,
         jobs::job_action,

@@ -195,7 +195,7 @@ impl TestApp {
             .upload(
                 &self.operator,
                 TETRA_STL.as_bytes().to_vec(),
-                r#"{"tolerance_mm": 0.1}"#,
+                r#"{"layer_height_mm": 0.6}"#,
             )
             .await;
         assert_eq!(status, 201, "{body}");
