@@ -331,34 +331,36 @@ function jobsView() {
   return { dispose: () => { live.handlers.delete(onEvent); clearInterval(timer); }, refresh: load };
 }
 
-// Parameters a job carries, with their units (mm, degrees) in the names.
-const PARAMS = [
-  ['tool_diameter_mm', 'Milling tool diameter', 'mm', 6, 0.5, 50, 0.1],
-  ['clearance_angle_deg', 'Tool clearance angle', '°', 10, 0, 45, 0.5],
-  ['layer_height_mm', 'Deposition layer height', 'mm', 1.2, 0.1, 5, 0.05],
-  ['bead_width_mm', 'Bead width', 'mm', 4, 0.5, 20, 0.1],
-  ['stepover_mm', 'Milling stepover', 'mm', 2, 0.1, 20, 0.1],
-  ['allowance_mm', 'Machining allowance over the nominal', 'mm', 0.5, 0, 5, 0.05],
-];
+// The parameters a job may carry come from the daemon (GET
+// /api/v1/job-parameters): key, label, unit, range and the value config.toml
+// gives each. Each replaces that config value for this job only.
+const unitText = (u) => (u === 'deg' ? '°' : u);
 
 function newJobView() {
   if (!session.canOperate()) {
     view.append(h('p', { class: 'ro-note', text: 'A viewer account cannot create jobs; ask for an operator login.' }));
     return {};
   }
+  let params = [];
+  const fields = h('div', { class: 'grid cols-2', 'data-testid': 'parameters' }, h('p', { class: 'muted', text: 'Loading the job parameters…' }));
   const form = h('form', { class: 'stack panel', 'data-testid': 'new-job', onsubmit: async (e) => {
     e.preventDefault();
     const fd = new FormData(form);
-    const params = {};
-    for (const [key, , , , min, max] of PARAMS) {
-      const v = Number(fd.get(key));
-      if (!Number.isFinite(v) || v < min || v > max) { showError('Creating the job', new Error(`${key} must be ${min} to ${max}`)); return; }
-      params[key] = v;
-      fd.delete(key);
+    const values = {};
+    for (const p of params) {
+      const raw = fd.get(p.key);
+      fd.delete(p.key);
+      if (raw === null || raw === '') continue; // left empty: config.toml's value
+      const v = Number(raw);
+      if (!Number.isFinite(v) || v < p.min || v > p.max) {
+        showError('Creating the job', new Error(`${p.label} (${p.key}) must be ${p.min} to ${p.max} ${unitText(p.unit)}, not ${raw}`));
+        return;
+      }
+      values[p.key] = v;
     }
     const start = fd.get('start') === 'on';
     fd.delete('start');
-    fd.set('parameters', JSON.stringify(params));
+    fd.set('parameters', JSON.stringify(values));
     submit.disabled = true;
     try {
       const d = await api('POST', '/api/v1/jobs', fd);
@@ -370,13 +372,22 @@ function newJobView() {
   h('label', {}, 'Name', h('input', { name: 'name', placeholder: 'e.g. die 4711, worn edge', maxlength: 200 })),
   h('label', {}, h('span', {}, 'Nominal CAD model ', h('span', { class: 'unit', text: '(STL, mm)' })),
     h('input', { name: 'nominal', type: 'file', accept: '.stl,model/stl', required: true })),
-  h('div', { class: 'grid cols-2' }, ...PARAMS.map(([key, label, unit, def, min, max, step]) => h('label', {},
-    h('span', {}, `${label} `, h('span', { class: 'unit', text: `(${unit})` })),
-    h('input', { name: key, type: 'number', value: def, min, max, step, required: true, inputmode: 'decimal' })))),
+  h('h2', { text: 'Parameters of this job (prefilled with the cell\'s configuration)' }),
+  fields,
   h('label', { class: 'row' }, h('input', { name: 'start', type: 'checkbox', checked: true, style: 'width:24px;height:24px' }), 'Start scanning right away'));
-  const submit = h('button', { class: 'primary', type: 'submit', text: 'Create job' });
+  const submit = h('button', { class: 'primary', type: 'submit', text: 'Create job', disabled: true });
   form.append(submit);
   view.append(form);
+  api('GET', '/api/v1/job-parameters').then((list) => {
+    params = list;
+    fields.replaceChildren(...list.map((p) => h('label', { title: `replaces ${p.overrides}` },
+      h('span', {}, `${p.label} `, h('span', { class: 'unit', text: `(${unitText(p.unit)}, ${p.min} to ${p.max})` })),
+      h('input', { name: p.key, type: 'number', value: Number(p.default.toPrecision(6)), min: p.min, max: p.max, step: 'any', inputmode: 'decimal' }))));
+    submit.disabled = false;
+  }).catch((e) => {
+    fields.replaceChildren(h('p', { class: 'ro-note', text: `The job parameters could not be loaded (${e.message}); reload the page.` }));
+    showError('Loading the job parameters', e);
+  });
   return {};
 }
 
@@ -397,46 +408,128 @@ function findKey(obj, re, ok = () => true, depth = 0) {
   for (const v of Object.values(obj)) { const r = findKey(v, re, ok, depth + 1); if (r !== undefined) return r; }
   return undefined;
 }
-const numbers = (v) => Array.isArray(v) && v.length > 1 && v.every((x) => typeof x === 'number');
 function flatMatrix(m) {
   const flat = Array.isArray(m) ? m.flat(2) : null;
   return flat && flat.length === 16 && flat.every(Number.isFinite) ? flat : null;
 }
 
-function drawHistogram(canvas, values, label) {
+/** A step of 1, 2 or 5 × 10^k that cuts `range` into at most `most` parts. */
+function niceStep(range, most) {
+  const raw = range / Math.max(1, most);
+  const p = 10 ** Math.floor(Math.log10(raw || 1));
+  for (const m of [1, 2, 5, 10]) if (m * p >= raw) return m * p;
+  return 10 * p;
+}
+const decimalsOf = (step) => Math.max(0, -Math.floor(Math.log10(step) + 1e-9));
+
+/** A plot's canvas sized to its box, with the frame (axes, ticks, labels)
+ *  drawn; returns where the data goes. `x`/`y`: { min, max, label, ticks? }. */
+function plotFrame(canvas, x, y) {
+  const dpr = window.devicePixelRatio || 1;
   const ctx = canvas.getContext('2d');
-  const w = canvas.width = canvas.clientWidth * devicePixelRatio, hgt = canvas.height = canvas.clientHeight * devicePixelRatio;
+  const w = canvas.width = Math.round(canvas.clientWidth * dpr), hgt = canvas.height = Math.round(canvas.clientHeight * dpr);
   ctx.clearRect(0, 0, w, hgt);
-  const v = values.filter(Number.isFinite);
-  if (!v.length) return;
-  // A loop, not Math.min(...v): a scan's residuals overflow the argument stack.
-  let lo = Infinity, hi = -Infinity;
-  for (const x of v) { if (x < lo) lo = x; if (x > hi) hi = x; }
-  const n = 30, bins = new Array(n).fill(0);
-  for (const x of v) bins[Math.min(n - 1, Math.floor(((x - lo) / (hi - lo || 1)) * n))]++;
-  const top = Math.max(...bins), pad = 22 * devicePixelRatio;
-  ctx.fillStyle = '#58a6ff';
-  bins.forEach((b, i) => { const bh = (b / top) * (hgt - 2 * pad); ctx.fillRect(i * (w / n) + 1, hgt - pad - bh, w / n - 2, bh); });
-  ctx.fillStyle = '#93a1b0'; ctx.font = `${12 * devicePixelRatio}px sans-serif`;
-  ctx.fillText(`${lo.toFixed(3)} mm`, 2, hgt - 4);
-  const r = `${hi.toFixed(3)} mm`; ctx.fillText(r, w - ctx.measureText(r).width - 2, hgt - 4);
-  ctx.fillText(`${label}: ${v.length} values, max bin ${top}`, 2, 14 * devicePixelRatio);
+  const font = 12 * dpr;
+  const box = { left: 52 * dpr, right: w - 10 * dpr, top: 22 * dpr, bottom: hgt - 34 * dpr };
+  const X = (v) => box.left + ((v - x.min) / (x.max - x.min || 1)) * (box.right - box.left);
+  const Y = (v) => box.bottom - ((v - y.min) / (y.max - y.min || 1)) * (box.bottom - box.top);
+  ctx.font = `${font}px sans-serif`;
+  ctx.strokeStyle = '#93a1b0'; ctx.fillStyle = '#93a1b0'; ctx.lineWidth = dpr;
+  ctx.beginPath(); ctx.moveTo(box.left, box.top); ctx.lineTo(box.left, box.bottom); ctx.lineTo(box.right, box.bottom); ctx.stroke();
+  const xTicks = x.ticks ?? (() => {
+    const step = niceStep(x.max - x.min, Math.max(2, Math.floor((box.right - box.left) / (70 * dpr))));
+    const out = [];
+    for (let v = Math.ceil(x.min / step - 1e-9) * step; v <= x.max + 1e-9 * step; v += step) out.push({ v, text: (Math.abs(v) < step / 2 ? 0 : v).toFixed(decimalsOf(step)) });
+    return out;
+  })();
+  ctx.textAlign = 'center'; ctx.textBaseline = 'top';
+  for (const t of xTicks) {
+    const px = X(t.v);
+    ctx.beginPath(); ctx.moveTo(px, box.bottom); ctx.lineTo(px, box.bottom + 4 * dpr); ctx.stroke();
+    ctx.fillText(t.text, px, box.bottom + 5 * dpr);
+  }
+  ctx.textBaseline = 'bottom';
+  ctx.fillText(x.label, (box.left + box.right) / 2, hgt - 1 * dpr);
+  const yStep = niceStep(y.max - y.min, 3);
+  ctx.textAlign = 'right'; ctx.textBaseline = 'middle';
+  for (let v = y.min; v <= y.max + 1e-9; v += yStep) {
+    const py = Y(v);
+    ctx.beginPath(); ctx.moveTo(box.left - 4 * dpr, py); ctx.lineTo(box.left, py); ctx.stroke();
+    ctx.fillText(String(Number(v.toFixed(decimalsOf(yStep)))), box.left - 6 * dpr, py);
+  }
+  ctx.save();
+  ctx.translate(12 * dpr, (box.top + box.bottom) / 2); ctx.rotate(-Math.PI / 2);
+  ctx.textAlign = 'center'; ctx.textBaseline = 'middle';
+  ctx.fillText(y.label, 0, 0);
+  ctx.restore();
+  ctx.textAlign = 'left'; ctx.textBaseline = 'alphabetic';
+  return { ctx, dpr, box, X, Y };
+}
+
+function legend(ctx, dpr, entries, x0, y0) {
+  let x = x0;
+  for (const [color, text] of entries) {
+    ctx.fillStyle = color; ctx.fillRect(x, y0 - 10 * dpr, 10 * dpr, 10 * dpr);
+    ctx.fillStyle = '#c9d1d9'; ctx.fillText(text, x + 14 * dpr, y0);
+    x += 14 * dpr + ctx.measureText(text).width + 16 * dpr;
+  }
+}
+
+/** The residual histogram of an alignment (alignment.json / report.json
+ *  `residuals`, mend-geometry's ResidualHistogram): bins of signed
+ *  point-to-plane residual in mm, the ICP's inliers and the points its
+ *  Tukey kernel rejected stacked apart, the kernel's cut-off dashed. */
+const isHistogram = (v) => !!v && typeof v === 'object' && Array.isArray(v.inliers) && Array.isArray(v.outliers)
+  && Number.isFinite(v.min_mm) && Number.isFinite(v.bin_width_mm) && v.bin_width_mm > 0;
+
+function drawHistogram(canvas, hg) {
+  const n = hg.inliers.length;
+  const counts = hg.inliers.map((c, i) => c + (hg.outliers[i] ?? 0));
+  let top = 0;
+  for (const c of counts) top = Math.max(top, c);
+  if (!n || !top) return false;
+  const max = hg.min_mm + n * hg.bin_width_mm;
+  const { ctx, dpr, box, X, Y } = plotFrame(canvas,
+    { min: hg.min_mm, max, label: 'signed point-to-plane residual (mm)' },
+    { min: 0, max: top, label: 'points' });
+  for (let i = 0; i < n; i++) {
+    const x0 = X(hg.min_mm + i * hg.bin_width_mm) + 0.5 * dpr;
+    const bw = Math.max(1, X(hg.min_mm + (i + 1) * hg.bin_width_mm) - x0 - 0.5 * dpr);
+    const inl = hg.inliers[i], out = hg.outliers[i] ?? 0;
+    ctx.fillStyle = '#58a6ff'; ctx.fillRect(x0, Y(inl), bw, box.bottom - Y(inl));
+    ctx.fillStyle = '#f0883e'; ctx.fillRect(x0, Y(inl + out), bw, Y(inl) - Y(inl + out));
+  }
+  if (Number.isFinite(hg.scale_mm) && hg.scale_mm > 0) {
+    ctx.strokeStyle = '#d29922'; ctx.setLineDash([4 * dpr, 3 * dpr]);
+    for (const v of [-hg.scale_mm, hg.scale_mm]) {
+      if (v < hg.min_mm || v > max) continue;
+      ctx.beginPath(); ctx.moveTo(X(v), box.top); ctx.lineTo(X(v), box.bottom); ctx.stroke();
+    }
+    ctx.setLineDash([]);
+  }
+  legend(ctx, dpr, [['#58a6ff', 'inliers'], ['#f0883e', 'outliers (Tukey weight 0)'], ['#d29922', `cut-off ±${fmt(hg.scale_mm, 3)} mm`]], box.left + 4 * dpr, 14 * dpr);
+  return true;
 }
 
 function drawLayers(canvas, layers, doneIdx) {
-  const ctx = canvas.getContext('2d');
-  const w = canvas.width = canvas.clientWidth * devicePixelRatio, hgt = canvas.height = canvas.clientHeight * devicePixelRatio;
-  ctx.clearRect(0, 0, w, hgt);
-  if (!layers.length) return;
-  const bw = w / layers.length, pad = 20 * devicePixelRatio;
+  if (!layers.length) return false;
+  const ticksEvery = Math.max(1, Math.ceil(layers.length / 12));
+  const ticks = layers.map((l, i) => ({ v: i + 0.5, text: String(i + 1) })).filter((t, i) => i % ticksEvery === 0 || i === layers.length - 1);
+  const { ctx, dpr, box, X, Y } = plotFrame(canvas,
+    { min: 0, max: layers.length, label: `layer (z ${layers[0].z.toFixed(2)} to ${layers[layers.length - 1].z.toFixed(2)} mm, torch height)`, ticks },
+    { min: 0, max: 100, label: '% deposited' });
+  let done = 0;
   layers.forEach((l, i) => {
     const frac = doneIdx === null ? 0 : Math.min(1, Math.max(0, (doneIdx - l.first) / Math.max(1, l.last - l.first)));
-    ctx.fillStyle = '#2b3642'; ctx.fillRect(i * bw + 2, pad, bw - 4, hgt - 2 * pad);
+    if (frac >= 1) done++;
+    const x0 = X(i) + 2 * dpr, bw = Math.max(1, X(i + 1) - X(i) - 4 * dpr);
+    ctx.fillStyle = '#2b3642'; ctx.fillRect(x0, Y(100), bw, box.bottom - Y(100));
     ctx.fillStyle = frac >= 1 ? '#3fb950' : '#f5a623';
-    const fh = frac * (hgt - 2 * pad); ctx.fillRect(i * bw + 2, hgt - pad - fh, bw - 4, fh);
+    ctx.fillRect(x0, Y(frac * 100), bw, box.bottom - Y(frac * 100));
   });
-  ctx.fillStyle = '#93a1b0'; ctx.font = `${12 * devicePixelRatio}px sans-serif`;
-  ctx.fillText(`${layers.length} layers, z ${layers[0].z.toFixed(2)} to ${layers[layers.length - 1].z.toFixed(2)} mm`, 2, 14 * devicePixelRatio);
+  ctx.font = `${12 * dpr}px sans-serif`;
+  legend(ctx, dpr, [['#3fb950', `done (${done} of ${layers.length})`], ['#f5a623', 'in progress'], ['#2b3642', 'to do']], box.left + 4 * dpr, 14 * dpr);
+  return true;
 }
 
 /** Layers of a deposition toolpath: runs of feed vertices at one Z. */
@@ -569,15 +662,19 @@ function jobView(id) {
     performance.mark('job:added');
     const scan = latest('merged_scan') ? displays.get(latest('merged_scan').id) : null;
     viewNote.textContent = scan ? `Scan: ${scan.header.count.toLocaleString()} of ${scan.header.source_count.toLocaleString()} points shown.` : 'The scan appears here once the part is scanned.';
-    // Residual histogram from the report.
-    // Per-point residuals: the first list of numbers under a "residual" key.
-    const values = findKey(report, /residual/i, numbers) ?? findKey(findKey(report, /residual/i), /./, numbers);
-    if (values && values.length) { histNote.textContent = ''; drawHistogram(hist, values.map(Number), 'point-to-plane residual'); }
-    else if (report) {
-      // No per-point list in this report: show the alignment's figures.
-      const al = findKey(report, /^(alignment|final)$/, (v) => typeof v === 'object') ?? report;
+    // The residual histogram: report.json `alignment.residuals` (extract)
+    // or alignment.json `final.residuals` (align).
+    if (report) {
+      const al = findKey(report, /^(alignment|final)$/, (v) => typeof v === 'object' && !Array.isArray(v)) ?? report;
+      const hg = isHistogram(al.residuals) ? al.residuals : findKey(report, /^residuals$/, isHistogram);
       const f = (k, d = 3) => (typeof al[k] === 'number' ? al[k].toFixed(d) : '—');
-      histNote.textContent = `RMS ${f('rms_mm')} mm, inliers ${typeof al.inlier_fraction === 'number' ? (al.inlier_fraction * 100).toFixed(1) : '—'} %, ${al.iterations ?? '—'} iterations, ${al.converged ? 'converged' : 'not converged'} (the report has no per-point residuals for a histogram)`;
+      const figures = `RMS ${f('rms_mm')} mm, inliers ${typeof al.inlier_fraction === 'number' ? (al.inlier_fraction * 100).toFixed(1) : '—'} %, ${al.iterations ?? '—'} iterations, ${al.converged ? 'converged' : 'not converged'}`;
+      if (hg && drawHistogram(hist, hg)) {
+        const beyond = (hg.below ?? 0) + (hg.above ?? 0);
+        histNote.textContent = `${figures}. Residuals below 0 lie inside the nominal. ${beyond ? `${beyond.toLocaleString()} outliers beyond ±${fmt(-hg.min_mm, 2)} mm (not drawn); ` : ''}${(hg.unmatched ?? 0).toLocaleString()} points without a nominal point within reach.`;
+      } else {
+        histNote.textContent = `${figures} (this report has no residual histogram: it was made by an older daemon).`;
+      }
     }
     updateLive(live.snapshot);
   }
@@ -677,12 +774,24 @@ function jobView(id) {
     verify.replaceChildren(...out);
   }
 
+  // The stages a step has reported so far, in order: done ones ticked, the
+  // current one highlighted (a step names its stages as it reaches them).
+  let stages = { step: null, names: [] };
   function drawProgress(ev) {
     progress.hidden = false;
+    if (stages.step !== ev.step) stages = { step: ev.step, names: [] };
+    // "view 3 of 6" counts up within one stage: one chip for the views.
+    const group = ev.stage.replace(/ \d+ of \d+$/, '');
+    const last = stages.names.at(-1);
+    if (!last || last.group !== group) stages.names.push({ group, text: ev.stage });
+    else last.text = ev.stage;
     const pct = Math.round(ev.fraction * 100);
+    const chips = stages.names.map((st, i) => badge(`${i < stages.names.length - 1 || ev.fraction >= 1 ? '✓ ' : '▶ '}${st.text}`,
+      i < stages.names.length - 1 || ev.fraction >= 1 ? 'ok' : 'info'));
     progress.replaceChildren(h('h2', { text: `Step ${ev.step}: ${ev.stage}` }),
-      h('div', { class: 'progress', role: 'progressbar', 'aria-valuenow': pct, 'aria-valuemin': 0, 'aria-valuemax': 100 },
-        h('div', { style: `width:${pct}%` })), h('p', { class: 'muted', text: `${pct} %` }));
+      h('div', { class: 'progress', role: 'progressbar', 'aria-valuenow': pct, 'aria-valuemin': 0, 'aria-valuemax': 100, 'aria-label': `${ev.step}: ${ev.stage}` },
+        h('div', { style: `width:${pct}%` })),
+      h('div', { class: 'row', 'data-testid': 'stages', style: 'margin-top:8px' }, ...chips, h('span', { class: 'muted', text: `${pct} %` })));
   }
 
   async function act(action, why) {
@@ -693,7 +802,10 @@ function jobView(id) {
     const j = detail.job, name = j.state.split(':')[0];
     head.replaceChildren(h('h1', { text: `Job ${j.id}: ${j.name}` }), badge(j.state, stateClass(j.state)),
       h('span', { class: 'muted', text: `created ${age(j.created_at)} by ${j.created_by}` }),
-      h('span', { class: 'muted', text: Object.entries(j.parameters).map(([k, v]) => `${k} ${v}`).join(' · ') }));
+      h('span', { class: 'muted', 'data-testid': 'job-parameters', text: Object.entries(j.parameters).map(([k, v]) => {
+        const m = k.match(/^(.*)_(mm|deg)$/);
+        return m ? `${m[1].replace(/_/g, ' ')} ${v} ${unitText(m[2])}` : `${k} ${v}`;
+      }).join(' · ') }));
     const steps = STEPS.map((s) => {
       const done = detail.transitions.some((t) => t.event === 'step_succeeded' && t.from_state === `running:${s}`);
       return badge(s, done ? 'ok' : j.state.endsWith(`:${s}`) ? stateClass(j.state) || 'info' : '');

@@ -194,8 +194,14 @@ try {
   cli(['synth', '--part', 'die', '--damage', 'cavity', '--out', join(tmp, 'part')]);
   const part = join(tmp, 'part', 'nominal.stl');
   writeFileSync(join(tmp, 'not-an.stl'), 'this is not an STL file\n');
+  // The shipped config.toml with the slack the server tests give the
+  // simulated devices (server/tests/cell_job.rs): on a loaded 2-core box a
+  // status reply of the motion simulator can stall past the 250 ms link
+  // timeout, and the cell then rightly latches its e-stop mid-test.
+  const config = join(tmp, 'config.toml');
+  writeFileSync(config, '[motion]\nlink_timeout_ms = 3000\n\n[torch]\nsim_watchdog_ms = 3000\nack_timeout_ms = 2000\n');
 
-  ({ daemon, base } = await startDaemon(bin, ['serve', '--bind', '127.0.0.1:0', '--data-dir', dataDir]));
+  ({ daemon, base } = await startDaemon(bin, ['serve', '--config', config, '--bind', '127.0.0.1:0', '--data-dir', dataDir]));
   console.log(`daemon at ${base}, data in ${dataDir}`);
 
   browser = await chromium.launch({ executablePath: CHROMIUM, headless: true, args: ARGS });
@@ -231,6 +237,8 @@ try {
     await page.goto(`${base}/#/new`);
     await page.waitForSelector('[data-testid=new-job]');
     await page.setInputFiles('input[name=nominal]', join(tmp, 'not-an.stl'));
+    // The parameters come from the daemon; the button waits for them.
+    await page.waitForSelector('[data-testid=new-job] button[type=submit]:not([disabled])');
     await page.click('[data-testid=new-job] button[type=submit]');
     const err = await page.waitForSelector('[data-testid=error]', { timeout: 10000 });
     const text = await err.textContent();
@@ -244,15 +252,23 @@ try {
     await page.goto(`${base}/#/new`);
     await page.waitForSelector('[data-testid=new-job]');
     await page.fill('input[name=name]', 'browser test die');
-    await page.fill('input[name=tool_diameter_mm]', '8');
+    // Every parameter shows its unit and range, prefilled from config.toml.
+    await page.waitForSelector('input[name=layer_height_mm]');
+    const labels = await page.textContent('[data-testid=parameters]');
+    for (const want of ['Milling tool diameter (mm', 'clearance angle from the tool axis (°', 'layer height (mm', 'bead width (mm']) {
+      check(labels.includes(want), `the form has no "${want}": ${labels}`);
+    }
+    // The job's own layer height (config.toml says 0.8 mm): the deposit
+    // program at the gate must be planned with it.
+    await page.fill('input[name=layer_height_mm]', '0.6');
     await page.setInputFiles('input[name=nominal]', part);
     await shot(page, '03-new-job.png');
     await page.click('[data-testid=new-job] button[type=submit]');
     await page.waitForURL(/#\/jobs\/\d+$/);
     jobId = Number(page.url().match(/#\/jobs\/(\d+)$/)[1]);
     const d = await job(page, jobId);
-    check(d.job.parameters.tool_diameter_mm === 8, 'parameters reached the daemon');
-    return `job ${jobId}, state ${d.job.state}`;
+    check(d.job.parameters.layer_height_mm === 0.6, `parameters reached the daemon: ${JSON.stringify(d.job.parameters)}`);
+    return `job ${jobId}, state ${d.job.state}, parameters ${JSON.stringify(d.job.parameters)}`;
   }, ['login']);
 
   await step('3D view drew the part', async () => {
@@ -299,6 +315,14 @@ try {
     await page.waitForSelector('[data-testid=twin]', { timeout: 15000 });
     const twin = await page.textContent('[data-testid=twin]');
     check(/PASS/.test(twin) && /collisions/.test(twin), `the verification panel shows ${twin}`);
+    // The alignment's residual histogram (alignment.json / report.json).
+    check(await inkOf(page, '[data-testid=histogram]') > 500, 'the residual histogram is empty');
+    // The deposit program is planned with the job's 0.6 mm layers.
+    const d = await job(page, jobId);
+    const dep = d.artifacts.filter((a) => a.kind === 'deposit_program').at(-1);
+    check(dep, 'no deposit program at the gate');
+    const nc = await page.evaluate(async (u) => (await fetch(u)).text(), `/api/v1/jobs/${jobId}/artifacts/${dep.id}`);
+    check(/\(PTA: layer 0\.6 /.test(nc), `deposit.nc is not planned with the job's layer height: ${nc.split('\n').slice(0, 3).join(' / ')}`);
     await shot(page, '06-gate-machine.png');
     return `${(Date.now() - t0) / 1000} s to the gate; ${await page.textContent('[data-testid=gate]')}`.slice(0, 200);
   }, ['3D view drew the part']);
@@ -394,6 +418,12 @@ try {
     const enabled = await vp.$$eval('[data-testid=actions] button, [data-testid=approve]', (bs) => bs.filter((b) => !b.disabled).map((b) => b.textContent));
     check(enabled.length === 0, `a viewer can press: ${enabled.join(', ')}`);
     check(await vp.isEnabled('#estop'), 'a viewer can press e-stop');
+    // Everything is shown to a viewer: the 3D view and the histogram drew.
+    await vp.waitForFunction(() => document.body.dataset.jobReady, null, { timeout: 30000 });
+    await vp.waitForTimeout(300);
+    const { ink, total } = await canvasInk(vp);
+    check(ink > total * 0.01, `the viewer's 3D view drew only ${ink} pixels`);
+    check(await inkOf(vp, '[data-testid=histogram]') > 500, "the viewer's residual histogram is empty");
     await shot(vp, '09-viewer-job.png');
     await vctx.close();
   }, ['create job']);
@@ -446,11 +476,14 @@ try {
     await page.waitForSelector('[data-testid=new-job]');
     await page.fill('input[name=name]', 'fixture die');
     await page.setInputFiles('input[name=nominal]', join(tmp, 'part', 'nominal.stl'));
-    const sawProgress = page.waitForSelector('[data-testid=progress]:not([hidden]) [role=progressbar]', { timeout: 30000 }).then(() => true, () => false);
+    await page.waitForSelector('[data-testid=new-job] button[type=submit]:not([disabled])');
+    // A progress bar with the stage names, driven by step_progress events.
+    const sawProgress = page.waitForSelector('[data-testid=progress]:not([hidden]) [role=progressbar] ~ [data-testid=stages] .badge', { timeout: 30000 }).then(() => true, () => false);
     await page.click('[data-testid=new-job] button[type=submit]');
     await page.waitForURL(/#\/jobs\/\d+$/);
     fid = Number(page.url().match(/#\/jobs\/(\d+)$/)[1]);
-    check(await sawProgress, 'no progress bar from step_progress events');
+    check(await sawProgress, 'no progress bar with stage names from step_progress events');
+    const stages = await page.$$eval('[data-testid=stages] .badge', (bs) => bs.map((b) => b.textContent)).catch(() => []);
     await waitState(page, fid, 'awaiting_approval:machine', 60000);
     await page.waitForSelector('[data-testid=gate]:not([hidden]) [data-testid=approve]', { timeout: 15000 });
     await page.waitForFunction(() => document.body.dataset.jobReady, null, { timeout: 30000 });
@@ -465,7 +498,7 @@ try {
     const gate = await page.textContent('[data-testid=gate]');
     check(/Feed length/.test(gate) && /Estimated time/.test(gate), `the gate shows: ${gate}`);
     await shot(page, '20-views-gate-machine.png');
-    return `layers ${layers.join(', ')}`;
+    return `layers ${layers.join(', ')}; stages seen ${stages.join(' ')}`;
   });
   await step('views: each layer alone', async () => {
     const boxes = page.locator('[data-testid=layers] input');
