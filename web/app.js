@@ -685,6 +685,15 @@ function jobView(id) {
     const prog = s.job_id === id ? s.program ?? '' : '';
     const key = /deposit/.test(prog) ? 'deposit_program' : /mill/.test(prog) ? 'mill_program' : null;
     const idx = key && line ? viewer.showProgramLine(key, line) : viewer.showProgramLine(null, null);
+    // A running program's progress is its line (the step itself reports
+    // only that the program started): line N of the program's last.
+    const running = detail?.job.state.match(/^running:(machine|print)$/);
+    const shownProg = key && latest(key) ? displays.get(latest(key).id) : null;
+    if (running && shownProg && line) {
+      const lines = shownProg.buffers.line;
+      const last = lines.length ? lines[lines.length - 1] : 0;
+      if (last > 0) drawProgress({ step: running[1], stage: `program line ${line} of ${last}`, fraction: Math.min(1, line / last) });
+    }
     const dep = latest('deposit_program') ? displays.get(latest('deposit_program').id) : null;
     if (dep) {
       const layers = layersOf(dep);
@@ -804,7 +813,7 @@ function jobView(id) {
       h('span', { class: 'muted', text: `created ${age(j.created_at)} by ${j.created_by}` }),
       h('span', { class: 'muted', 'data-testid': 'job-parameters', text: Object.entries(j.parameters).map(([k, v]) => {
         const m = k.match(/^(.*)_(mm|deg)$/);
-        return m ? `${m[1].replace(/_/g, ' ')} ${v} ${unitText(m[2])}` : `${k} ${v}`;
+        return m ? `${m[1].replace(/_/g, ' ')} ${v}${m[2] === 'deg' ? '°' : ` ${m[2]}`}` : `${k} ${v}`;
       }).join(' · ') }));
     const steps = STEPS.map((s) => {
       const done = detail.transitions.some((t) => t.event === 'step_succeeded' && t.from_state === `running:${s}`);

@@ -555,6 +555,8 @@ try {
     await page.waitForTimeout(600);
     const m2 = await page.evaluate(() => window.mendcell.viewer.marker.position.toArray());
     check(m1.some((v, i) => Math.abs(v - m2[i]) > 1e-6), `the marker stayed at ${m1}`);
+    // The progress bar follows the program line by line.
+    await page.waitForFunction(() => /program line \d+ of \d+/.test(document.querySelector('[data-testid=progress]:not([hidden])')?.textContent ?? ''), null, { timeout: 10000 });
     await shot(page, '22-views-milling.png');
     const bar = await page.textContent('#cellbar-pos');
     await waitState(page, fid, 'awaiting_approval:print', 60000);

@@ -154,7 +154,8 @@ impl ResidualHistogram {
                 continue;
             };
             let bin = ((r - h.min_mm) / bin_width_mm).floor();
-            if !(bin >= 0.0) {
+            // A NaN (no scale to bin by) counts below, as far out as can be.
+            if bin.is_nan() || bin < 0.0 {
                 h.below += 1;
             } else if bin >= h.inliers.len() as f64 {
                 h.above += 1;
