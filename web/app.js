@@ -692,7 +692,7 @@ function jobView(id) {
     if (running && shownProg && line) {
       const lines = shownProg.buffers.line;
       const last = lines.length ? lines[lines.length - 1] : 0;
-      if (last > 0) drawProgress({ step: running[1], stage: `program line ${line} of ${last}`, fraction: Math.min(1, line / last) });
+      if (last > 0) drawProgress({ step: running[1], stage: `program line ${line} of ${last}`, fraction: Math.min(1, line / last) }, true);
     }
     const dep = latest('deposit_program') ? displays.get(latest('deposit_program').id) : null;
     if (dep) {
@@ -786,17 +786,21 @@ function jobView(id) {
   // The stages a step has reported so far, in order: done ones ticked, the
   // current one highlighted (a step names its stages as it reaches them).
   let stages = { step: null, names: [] };
-  function drawProgress(ev) {
+  // `transient`: the dashboard's own reading (a program's line), shown as
+  // the current stage but not kept among the step's stages.
+  function drawProgress(ev, transient = false) {
     progress.hidden = false;
     if (stages.step !== ev.step) stages = { step: ev.step, names: [] };
     // "view 3 of 6" counts up within one stage: one chip for the views.
     const group = ev.stage.replace(/ \d+ of \d+$/, '');
-    const last = stages.names.at(-1);
-    if (!last || last.group !== group) stages.names.push({ group, text: ev.stage });
-    else last.text = ev.stage;
+    const names = stages.names.slice();
+    const last = names.at(-1);
+    if (!last || last.group !== group) names.push({ group, text: ev.stage });
+    else names[names.length - 1] = { group, text: ev.stage };
+    if (!transient) stages.names = names;
     const pct = Math.round(ev.fraction * 100);
-    const chips = stages.names.map((st, i) => badge(`${i < stages.names.length - 1 || ev.fraction >= 1 ? '✓ ' : '▶ '}${st.text}`,
-      i < stages.names.length - 1 || ev.fraction >= 1 ? 'ok' : 'info'));
+    const chips = names.map((st, i) => badge(`${i < names.length - 1 || ev.fraction >= 1 ? '✓ ' : '▶ '}${st.text}`,
+      i < names.length - 1 || ev.fraction >= 1 ? 'ok' : 'info'));
     progress.replaceChildren(h('h2', { text: `Step ${ev.step}: ${ev.stage}` }),
       h('div', { class: 'progress', role: 'progressbar', 'aria-valuenow': pct, 'aria-valuemin': 0, 'aria-valuemax': 100, 'aria-label': `${ev.step}: ${ev.stage}` },
         h('div', { style: `width:${pct}%` })),

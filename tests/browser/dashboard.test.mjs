@@ -557,6 +557,9 @@ try {
     check(m1.some((v, i) => Math.abs(v - m2[i]) > 1e-6), `the marker stayed at ${m1}`);
     // The progress bar follows the program line by line.
     await page.waitForFunction(() => /program line \d+ of \d+/.test(document.querySelector('[data-testid=progress]:not([hidden])')?.textContent ?? ''), null, { timeout: 10000 });
+    await page.waitForTimeout(500);
+    const chips = await page.$$eval('[data-testid=stages] .badge', (bs) => bs.map((b) => b.textContent));
+    check(chips.length <= 3, `the progress shows a chip per program line: ${chips.join(' | ')}`);
     await shot(page, '22-views-milling.png');
     const bar = await page.textContent('#cellbar-pos');
     await waitState(page, fid, 'awaiting_approval:print', 60000);
