@@ -16,7 +16,10 @@
 use nalgebra::{Matrix3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion};
 use rayon::prelude::*;
 
-use super::icp::{icp_point_to_plane, IcpConfig, IcpResult, Target};
+use super::icp::{
+    icp_point_to_plane, icp_point_to_plane_with_residuals, IcpConfig, IcpResult, ResidualHistogram,
+    Target,
+};
 use crate::cloud::filter::voxel_downsample;
 use crate::cloud::{PointCloud, PointIndex};
 use crate::math::{Isometry3, Point3, Vector3};
@@ -59,7 +62,7 @@ impl Default for AlignConfig {
 }
 
 /// The nominal placed in the machine frame.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Alignment {
     pub machine_from_nominal: Isometry3,
     pub rms_mm: f64,
@@ -67,6 +70,9 @@ pub struct Alignment {
     pub iterations: usize,
     pub converged: bool,
     pub hypotheses: usize,
+    /// The point-to-plane residuals of the last ICP's final
+    /// correspondences (scan points against the nominal samples).
+    pub residuals: ResidualHistogram,
 }
 
 /// Why a scan could not be aligned.
@@ -296,20 +302,20 @@ pub fn search(
         rotation_tolerance_rad: 1e-5,
         ..config.icp
     };
-    let (mid, coarse_iterations) = finalists
+    let (mid, residuals, coarse_iterations) = finalists
         .into_par_iter()
         .map(|coarse_result| {
-            let mid = icp_point_to_plane(
+            let (mid, residuals) = icp_point_to_plane_with_residuals(
                 &medium,
                 &medium_target_view,
                 coarse_result.target_from_source,
                 &medium_icp,
             );
-            (mid, coarse_result.iterations)
+            (mid, residuals, coarse_result.iterations)
         })
         .min_by(|a, b| score(&a.0).total_cmp(&score(&b.0)))
         .ok_or(AlignError::EmptyNominal)?;
-    finish(mid, coarse_iterations, tried, config)
+    finish(mid, residuals, coarse_iterations, tried, config)
 }
 
 /// Coarse results scoring within this factor of the best cannot be told
@@ -379,13 +385,19 @@ pub fn align(
         normals,
         index: &index,
     };
-    let fine = icp_point_to_plane(
+    let (fine, residuals) = icp_point_to_plane_with_residuals(
         scan,
         &target,
         global.machine_from_nominal.inverse(),
         &config.icp,
     );
-    finish(fine, global.iterations, global.hypotheses, config)
+    finish(
+        fine,
+        residuals,
+        global.iterations,
+        global.hypotheses,
+        config,
+    )
 }
 
 /// Every this-many-th point is used for the first pass of [`refine`].
@@ -429,12 +441,13 @@ pub fn refine(
         start = first.target_from_source;
         iterations = first.iterations;
     }
-    let fine = icp_point_to_plane(&kept, &target, start, &config.icp);
-    finish(fine, iterations, 0, config)
+    let (fine, residuals) = icp_point_to_plane_with_residuals(&kept, &target, start, &config.icp);
+    finish(fine, residuals, iterations, 0, config)
 }
 
 fn finish(
     fine: IcpResult,
+    residuals: ResidualHistogram,
     earlier_iterations: usize,
     tried: usize,
     config: &AlignConfig,
@@ -457,5 +470,6 @@ fn finish(
         iterations: earlier_iterations + fine.iterations,
         converged: fine.converged,
         hypotheses: tried,
+        residuals,
     })
 }
