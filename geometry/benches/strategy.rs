@@ -2,8 +2,10 @@
 //! orientation search, both meshes (and the per-run checks) of
 //! `strategy::plan` on the die with two damage sites, the damaged points
 //! sampled densely on the true damaged surface. Goal: ≤ 1.0 s on the 2-core
-//! reference machine. Measured: 858 ms (832–889 ms) for 103,595 points on
-//! the shared 2-core box under load from other builds (load average ~13).
+//! reference machine. Measured: 752 ms (719–790 ms) and 798 ms (754–841 ms)
+//! for 103,595 points with walls at the true 18°, against 762 / 821 ms for
+//! the walls flattened to 24.7° in alternating runs, on the shared 2-core
+//! box under load from other builds (load average ~11–12).
 //!
 //! `MENDCELL_BENCH_POINTS` overrides the number of points.
 

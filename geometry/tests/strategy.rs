@@ -236,15 +236,13 @@ fn manifold_of(mesh: &TriMesh) -> Manifold {
     Manifold::from_mesh_gl64(&gl)
 }
 
-/// The thesis's envelope (§3.6.4): one convex hull of the truncated cones
-/// (walls rising `slope` mm per mm) over every damaged point, along the
-/// machine z; its volume in the nominal.
-fn thesis_envelope_volume(
-    points: &[Point3],
-    nominal_machine: &TriMesh,
-    cut: &CutShape,
-    slope: f64,
-) -> f64 {
+/// The thesis's envelope (§3.6.4): one convex hull of the tool's truncated
+/// cones (flat floor of the mill's radius, walls at exactly the wall angle)
+/// over every damaged point, along the machine z; its volume in the nominal.
+/// The cones are 48-gons inscribed in their circles, so this is a hair
+/// (≤ 0.2 % in radius) smaller than the thesis's envelope.
+fn thesis_envelope_volume(points: &[Point3], nominal_machine: &TriMesh, cut: &CutShape) -> f64 {
+    let slope = cut.slope();
     let cap = nominal_machine
         .vertices
         .iter()
@@ -396,28 +394,25 @@ fn check_case(name: &str, part: &DamagedPart, config: &StrategyConfig, economy: 
         .flatten()
         .map(|p| machine_from_nominal * p)
         .collect();
-    // The same method as the thesis with the walls this plan's facets have
-    // (cones at cot θ / √2, see strategy::envelope), and with exact θ cones.
-    let thesis = thesis_envelope_volume(
-        &all_points,
-        &nominal_machine,
-        &cut,
-        cut.slope() / std::f64::consts::SQRT_2,
-    );
-    let thesis_exact = thesis_envelope_volume(&all_points, &nominal_machine, &cut, cut.slope());
+    // The thesis's method with the same tool: exact θ cones.
+    let thesis_exact = thesis_envelope_volume(&all_points, &nominal_machine, &cut);
     println!(
         "{name}: A = {:.1} mm³, missing {:.1} mm³, A/missing = {:.2}, ideal cut {:.1} mm³ (A/ideal {:.2}), \
-         thesis convex envelope {:.1} mm³ (A/thesis {:.2}; with exact 18° cones {:.1} mm³), \
-         missing volume inside A {:.1}%, table {:?}",
+         thesis convex envelope with exact {:.0}° cones {:.1} mm³ (A/thesis {:.3}), \
+         missing volume inside A {:.1}%, steepest cut face {:.6}° from the axis, table {:?}",
         v.deposit_mm3,
         missing,
         v.deposit_mm3 / missing,
         ideal_total,
         v.deposit_mm3 / ideal_total,
-        thesis,
-        v.deposit_mm3 / thesis,
+        cut.wall_deg,
         thesis_exact,
+        v.deposit_mm3 / thesis_exact,
         captured * 100.0,
+        plan.regions
+            .iter()
+            .map(|r| r.checks.min_wall_deg)
+            .fold(90.0, f64::min),
         plan.regions
             .iter()
             .map(|r| (r.id, r.a_deg.round(), r.b_deg.round()))
@@ -444,9 +439,10 @@ fn check_case(name: &str, part: &DamagedPart, config: &StrategyConfig, economy: 
         v.deposit_mm3
     );
     assert!(
-        v.deposit_mm3 <= thesis * (1.0 + 1e-6),
-        "{name}: A = {} mm³ > thesis envelope {thesis}",
-        v.deposit_mm3
+        v.deposit_mm3 <= thesis_exact * (1.0 + 1e-6),
+        "{name}: A = {} mm³ > thesis envelope {thesis_exact} (exact {}° cones)",
+        v.deposit_mm3,
+        cut.wall_deg
     );
     Outcome {
         deposit_mm3: v.deposit_mm3,

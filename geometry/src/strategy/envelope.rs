@@ -14,10 +14,22 @@
 //! the point); (2) the winners' cones are stamped over the grid. A point
 //! that wins no node only matters where its cone undercuts every winner's,
 //! which costs at most `cot θ · cell/√2` of height (the winner at the node
-//! next to its disk rim is at most as high). The cones rise at `cot θ / √2`
-//! so that no facet of the piecewise-linear floor is steeper than θ (see
-//! `cone_floor`): the walls of the mesh lie between θ and
-//! `atan(√2 · tan θ)` from the axis, the price of an exact facet check.
+//! next to its disk rim is at most as high).
+//!
+//! The cones rise at the true `cot θ`, but for a slack that follows the
+//! walls' curvature (`CURVATURE_SLACK`: ≈ 0.2 mm of height 30 mm out, on
+//! 0.25 mm cells). A plane through three nodes of a function rising at most
+//! `cot θ` per mm can still be up to √2 steeper (each leg of a cell's right
+//! triangle may rise the full `cot θ · cell`), so the mesh is made
+//! facet-safe (`make_facets_safe`): each cell is split along the diagonal
+//! whose two triangles follow the function (on a plane any split does, on a
+//! curved wall with its slack one of the two does), and the few cells where
+//! neither does (ridges where cones meet slantwise) have one node lowered by
+//! the least amount that brings the cell's facets to the wall angle.
+//! Lowering only deepens the cut, so every damaged point stays covered. No
+//! facet of the floor is steeper than θ: the walls of the mesh lie between θ
+//! and about 1 % flatter by the floor's rim, where the old fixed `cot θ / √2`
+//! made them 6.7° flatter everywhere (24.7° for 18°).
 
 use parry3d_f64::query::{Ray, RayCast};
 use parry3d_f64::shape::{FeatureId, TriMesh as ParryMesh};
@@ -42,7 +54,83 @@ pub struct HeightField {
     pub cap: f64,
     /// Top of the envelope solid.
     pub lid: f64,
+    /// How cell (i, j) (at `j * (nx − 1) + i`) is split into triangles.
+    pub splits: Vec<CellSplit>,
 }
+
+/// The triangles of one grid cell.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CellSplit {
+    /// Two triangles on the diagonal (i, j)–(i + 1, j + 1).
+    Main,
+    /// Two triangles on the diagonal (i + 1, j)–(i, j + 1).
+    Anti,
+}
+
+/// How much flatter than the wall the cones are near their floor, per mm
+/// of cell: the wall's slope at distance d from the cone's axis is
+/// `cot θ · (1 − CURVATURE_SLACK · cell / d)`.
+///
+/// Why: a plane through three nodes of a curved wall samples its slope in
+/// two directions at two places, so on a cone of radius d it can be steeper
+/// than the wall by a fraction of order cell / d (measured: up to 0.1 % on
+/// the walls of a tall cut, 5 % by the floor's rim). Walls exactly at θ have
+/// no room for that: each node lowered to fix a facet drags the wall above it
+/// down, and on a tall cut those drops add up (13,000 mm of drops and 2 % of
+/// extra volume for a side defect cut from above). A slack that follows the
+/// curvature absorbs it where it arises and costs only
+/// `cot θ · CURVATURE_SLACK · cell · ln(d / r)` of height far out (≈ 0.2 mm
+/// at d = 30 mm); a uniformly flatter wall costs more (measured on the same
+/// tall cut: 3,890 mm³ with this, 3,894 mm³ with walls 1 % flatter; 0.05
+/// leaves the drops adding up again, 0.2 costs more).
+const CURVATURE_SLACK: f64 = 0.1;
+
+/// The wall profile of one inverted truncated cone.
+#[derive(Debug, Clone, Copy)]
+struct ConeWall {
+    /// Rise per mm of run far from the axis.
+    slope: f64,
+    /// Radius of the flat floor.
+    floor_radius: f64,
+    /// `CURVATURE_SLACK · cell` (≤ half the floor radius), or 0 for no slack.
+    bend: f64,
+}
+
+impl ConeWall {
+    /// Height of the wall above the floor at distance `d` from the axis:
+    /// `slope · ((d − r) − bend · ln(d / r))`, whose slope
+    /// `slope · (1 − bend / d)` is never above `slope`.
+    fn rise(&self, d: f64) -> f64 {
+        let r = self.floor_radius;
+        if d <= r {
+            0.0
+        } else {
+            self.slope * ((d - r) - self.bend * (d / r).ln())
+        }
+    }
+
+    /// A distance from the axis beyond which the wall has risen more than
+    /// `height` (the slope is at least `slope · (1 − bend / r)`).
+    fn reach(&self, height: f64) -> f64 {
+        let r = self.floor_radius;
+        r + height.max(0.0) / (self.slope * (1.0 - self.bend / r))
+    }
+}
+
+/// What a floor is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Facets {
+    /// A mesh to cut with: no facet steeper than the wall angle.
+    AtWallAngle,
+    /// Only the node heights count (scoring orientations by columns): the
+    /// cells keep the plain split, whose facets may be up to √2 steeper.
+    NodesOnly,
+}
+
+/// Facets are held this much (relative) below the wall slope, so that the
+/// wall-angle check (which allows 1e-6° ≈ 6e-8 relative) still passes after
+/// the booleans recompute the faces' normals in F0.
+pub const FACET_MARGIN: f64 = 1e-9;
 
 impl HeightField {
     /// The cone floor of `points_in_tool` for a part whose vertices are
@@ -54,15 +142,14 @@ impl HeightField {
         cut: &CutShape,
         cell_mm: f64,
         max_nodes: usize,
+        facets: Facets,
     ) -> Option<HeightField> {
         if points_in_tool.is_empty() || nominal_in_tool.is_empty() {
             return None;
         }
-        // Facet-safe rise: a plane through three grid nodes of a function
-        // whose rise is at most s per mm has a gradient of at most √2·s (each
-        // leg of the cell's triangle rises ≤ s·cell), so cones stamped at
-        // cot θ / √2 give a mesh none of whose facets is steeper than θ.
-        let slope = cut.slope() / std::f64::consts::SQRT_2;
+        // The wall slope, a hair under cot θ so that exact walls keep a
+        // rounding-proof slack below the facet limit (`FACET_MARGIN`).
+        let slope = cut.slope() * (1.0 - 2.0 * FACET_MARGIN);
         let r = cut.floor_radius_mm;
         let mut nmin = nominal_in_tool[0];
         let mut nmax = nominal_in_tool[0];
@@ -77,18 +164,29 @@ impl HeightField {
             .iter()
             .map(|p| (p.x, p.y, p.z - cut.margin_mm))
             .collect();
-        let reach = |c: f64| r + (cap - c).max(0.0) / slope;
+        let wall = |cell: f64| ConeWall {
+            slope,
+            floor_radius: r,
+            bend: match facets {
+                Facets::AtWallAngle => (CURVATURE_SLACK * cell).min(0.5 * r),
+                Facets::NodesOnly => 0.0,
+            },
+        };
         // Support of the cones below the cap, clipped to one cell beyond the
         // part (outside its footprint the envelope cuts nothing).
-        let mut lo = [f64::INFINITY; 2];
-        let mut hi = [f64::NEG_INFINITY; 2];
-        for &(x, y, c) in &seeds {
-            let rr = reach(c);
-            lo = [lo[0].min(x - rr), lo[1].min(y - rr)];
-            hi = [hi[0].max(x + rr), hi[1].max(y + rr)];
-        }
+        let support = |wall: &ConeWall| {
+            let mut lo = [f64::INFINITY; 2];
+            let mut hi = [f64::NEG_INFINITY; 2];
+            for &(x, y, c) in &seeds {
+                let rr = wall.reach(cap - c);
+                lo = [lo[0].min(x - rr), lo[1].min(y - rr)];
+                hi = [hi[0].max(x + rr), hi[1].max(y + rr)];
+            }
+            (lo, hi)
+        };
         let mut cell = cell_mm;
         let (x0, y0, nx, ny) = loop {
+            let (lo, hi) = support(&wall(cell));
             let clip_lo = [nmin.x - 2.0 * cell, nmin.y - 2.0 * cell];
             let clip_hi = [nmax.x + 2.0 * cell, nmax.y + 2.0 * cell];
             let a = [lo[0].max(clip_lo[0]), lo[1].max(clip_lo[1])];
@@ -106,6 +204,7 @@ impl HeightField {
             }
             cell *= ((nx * ny) as f64 / max_nodes.max(16) as f64).sqrt() * 1.01;
         };
+        let wall = wall(cell);
 
         // (1) Disk stamp: per node the lowest seed whose floor disk covers it.
         let mut order: Vec<usize> = (0..seeds.len()).collect();
@@ -150,7 +249,7 @@ impl HeightField {
             .iter()
             .map(|&k| {
                 let (x, y, c) = seeds[k as usize];
-                (y, x, c, reach(c))
+                (y, x, c, wall.reach(cap - c))
             })
             .collect();
         by_y.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -180,14 +279,14 @@ impl HeightField {
                 {
                     let dx = x0 + i as f64 * cell - sx;
                     let d = (dx * dx + dy * dy).sqrt();
-                    let v = c + (d - r).max(0.0) * slope;
+                    let v = c + wall.rise(d);
                     if v < *slot {
                         *slot = v;
                     }
                 }
             }
         });
-        let field = HeightField {
+        let mut field = HeightField {
             x0,
             y0,
             cell_mm: cell,
@@ -196,8 +295,91 @@ impl HeightField {
             z,
             cap,
             lid,
+            splits: vec![CellSplit::Main; (nx - 1) * (ny - 1)],
         };
+        if facets == Facets::AtWallAngle {
+            field.make_facets_safe(cut.slope() * cell);
+        }
         Some(field)
+    }
+
+    /// Splits every cell so that none of its facets rises more than
+    /// `max_rise` per cell length (`cot θ · cell`), lowering nodes where
+    /// neither split can.
+    ///
+    /// A cell's four edge rises `bottom = z10 − z00`, `top = z11 − z01`,
+    /// `left = z01 − z00`, `right = z11 − z10` give the gradients (× cell) of
+    /// its triangles: (bottom, right) and (top, left) for the main diagonal,
+    /// (bottom, left) and (top, right) for the anti-diagonal. Of the splits
+    /// within the limit the one with the higher floor (less cut) is kept.
+    /// Where neither is (a ridge where two cones meet crosses the cell
+    /// slantwise), the node whose lowering brings the steeper triangle to
+    /// the limit by the least amount is lowered, and the cells around it are
+    /// looked at again (a worklist; nodes only go down, so it ends). With
+    /// the walls' curvature slack this is rare: on the generated cases 1 to
+    /// 56 lowerings per envelope, and 527 summing to 1.1 mm on a 40 mm deep
+    /// cut from above.
+    fn make_facets_safe(&mut self, max_rise: f64) {
+        let (nx, ny) = (self.nx, self.ny);
+        if nx < 2 || ny < 2 {
+            return;
+        }
+        // Lowered nodes go to the stamp's slope: the same slack as the walls.
+        let target = max_rise * (1.0 - 2.0 * FACET_MARGIN);
+        let accept2 = (max_rise * (1.0 - FACET_MARGIN)).powi(2);
+        let cells_x = nx - 1;
+        let z = &self.z;
+        let first: Vec<Option<CellSplit>> = (0..cells_x * (ny - 1))
+            .into_par_iter()
+            .map(|c| fit_cell(&cell_corners(z, nx, c % cells_x, c / cells_x), accept2))
+            .collect();
+        let mut queued = vec![false; first.len()];
+        let mut queue = std::collections::VecDeque::new();
+        for (c, fit) in first.iter().enumerate() {
+            match fit {
+                Some(split) => self.splits[c] = *split,
+                None => {
+                    queued[c] = true;
+                    queue.push_back(c);
+                }
+            }
+        }
+        // Each lowering is at least a rounding step; bounded all the same
+        // (a cell left steep fails the plan's wall check, it does not hang).
+        let mut budget = 64 * first.len() + 1024;
+        while let Some(c) = queue.pop_front() {
+            queued[c] = false;
+            let (i, j) = (c % cells_x, c / cells_x);
+            let corners = cell_corners(&self.z, nx, i, j);
+            if let Some(split) = fit_cell(&corners, accept2) {
+                self.splits[c] = split;
+                continue;
+            }
+            let anti = split_rise2(&corners, true) < split_rise2(&corners, false);
+            self.splits[c] = if anti {
+                CellSplit::Anti
+            } else {
+                CellSplit::Main
+            };
+            if budget == 0 {
+                break;
+            }
+            budget -= 1;
+            let (node, drop) = lowering(&corners, anti, target);
+            let (di, dj) = [(0, 0), (1, 0), (0, 1), (1, 1)][node];
+            let (ni, nj) = (i + di, j + dj);
+            self.z[nj * nx + ni] -= drop;
+            // The (up to) four cells sharing the node.
+            for cj in nj.saturating_sub(1)..=nj.min(ny - 2) {
+                for ci in ni.saturating_sub(1)..=ni.min(nx - 2) {
+                    let k = cj * cells_x + ci;
+                    if !queued[k] {
+                        queued[k] = true;
+                        queue.push_back(k);
+                    }
+                }
+            }
+        }
     }
 
     fn at(&self, i: usize, j: usize) -> f64 {
@@ -205,28 +387,32 @@ impl HeightField {
     }
 
     #[cfg(test)]
-    /// The two triangles of cell (i, j), as node indices; the first covers
-    /// u ≥ v of the cell's local coordinates, the second v > u.
-    fn cell_triangles(&self, i: usize, j: usize) -> [[usize; 3]; 2] {
-        let n = |a: usize, b: usize| b * self.nx + a;
-        [
-            [n(i, j), n(i + 1, j), n(i + 1, j + 1)],
-            [n(i, j), n(i + 1, j + 1), n(i, j + 1)],
-        ]
+    /// The triangles of cell (i, j) in the tool frame, counter-clockwise seen
+    /// from the tool.
+    fn cell_facets(&self, i: usize, j: usize) -> Vec<[Point3; 3]> {
+        let corners = [
+            self.node(i, j),
+            self.node(i + 1, j),
+            self.node(i, j + 1),
+            self.node(i + 1, j + 1),
+        ];
+        match self.splits[j * (self.nx - 1) + i] {
+            CellSplit::Main => vec![
+                [corners[0], corners[1], corners[3]],
+                [corners[0], corners[3], corners[2]],
+            ],
+            CellSplit::Anti => vec![
+                [corners[0], corners[1], corners[2]],
+                [corners[1], corners[3], corners[2]],
+            ],
+        }
     }
 
     #[cfg(test)]
-    /// Gradient of a cell triangle of `cell_triangles` (index 0 or 1).
-    fn gradient(&self, t: &[usize; 3], first: bool) -> (f64, f64) {
-        let h = self.cell_mm;
-        let [a, b, c] = [self.z[t[0]], self.z[t[1]], self.z[t[2]]];
-        if first {
-            // (i,j) (i+1,j) (i+1,j+1)
-            ((b - a) / h, (c - b) / h)
-        } else {
-            // (i,j) (i+1,j+1) (i,j+1)
-            ((b - c) / h, (c - a) / h)
-        }
+    /// Gradient (rise per mm in x and y) of a facet.
+    fn gradient(t: &[Point3; 3]) -> (f64, f64) {
+        let n = (t[1] - t[0]).cross(&(t[2] - t[0]));
+        (-n.x / n.z, -n.y / n.z)
     }
 
     /// The floor at tool-frame (x, y) on the mesh's triangles; `None` outside the grid.
@@ -254,10 +440,11 @@ impl HeightField {
             self.at(i + 1, j + 1),
             self.at(i, j + 1),
         );
-        Some(if fu >= fv {
-            f00 + fu * (f10 - f00) + fv * (f11 - f10)
-        } else {
-            f00 + fv * (f01 - f00) + fu * (f11 - f01)
+        Some(match self.splits[j * (self.nx - 1) + i] {
+            CellSplit::Main if fu >= fv => f00 + fu * (f10 - f00) + fv * (f11 - f10),
+            CellSplit::Main => f00 + fv * (f01 - f00) + fu * (f11 - f01),
+            CellSplit::Anti if fu + fv <= 1.0 => f00 + fu * (f10 - f00) + fv * (f01 - f00),
+            CellSplit::Anti => f11 + (1.0 - fu) * (f01 - f11) + (1.0 - fv) * (f10 - f11),
         })
     }
 
@@ -314,9 +501,19 @@ impl HeightField {
         let mut triangles: Vec<[u32; 3]> = Vec::with_capacity(2 * nx * ny + 8 * (nx + ny));
         for j in 0..ny - 1 {
             for i in 0..nx - 1 {
-                // Facing −z (out of the solid, which lies above).
-                triangles.push([n(i, j), n(i + 1, j + 1), n(i + 1, j)]);
-                triangles.push([n(i, j), n(i, j + 1), n(i + 1, j + 1)]);
+                // Facing −z (out of the solid, which lies above): clockwise
+                // seen from the tool.
+                let corners = [n(i, j), n(i + 1, j), n(i, j + 1), n(i + 1, j + 1)];
+                match self.splits[j * (nx - 1) + i] {
+                    CellSplit::Main => {
+                        triangles.push([corners[0], corners[3], corners[1]]);
+                        triangles.push([corners[0], corners[2], corners[3]]);
+                    }
+                    CellSplit::Anti => {
+                        triangles.push([corners[0], corners[2], corners[1]]);
+                        triangles.push([corners[1], corners[2], corners[3]]);
+                    }
+                }
             }
         }
         // Border loop, counter-clockwise seen from the tool.
@@ -351,6 +548,108 @@ impl HeightField {
             triangles,
         }
     }
+}
+
+/// Floor heights of cell (i, j)'s corners: (i, j), (i + 1, j), (i, j + 1), (i + 1, j + 1).
+fn cell_corners(z: &[f64], nx: usize, i: usize, j: usize) -> [f64; 4] {
+    let k = j * nx + i;
+    [z[k], z[k + 1], z[k + nx], z[k + nx + 1]]
+}
+
+/// The right triangles of a cell's split, each as (right-angle corner,
+/// corner along x from it, corner along y from it), corners numbered as in
+/// [`cell_corners`]. The gradient × cell of such a triangle is
+/// `(z[x] − z[right], z[y] − z[right])` up to sign.
+fn split_triangles(anti: bool) -> [[usize; 3]; 2] {
+    if anti {
+        // (0,0)(1,0)(0,1) and (1,1)(0,1)(1,0).
+        [[0, 1, 2], [3, 2, 1]]
+    } else {
+        // (1,0)(0,0)(1,1) and (0,1)(1,1)(0,0).
+        [[1, 0, 3], [2, 3, 0]]
+    }
+}
+
+/// Squared rise × cell of the steeper triangle of a split.
+fn split_rise2(c: &[f64; 4], anti: bool) -> f64 {
+    split_triangles(anti)
+        .iter()
+        .map(|&[r, x, y]| (c[x] - c[r]).powi(2) + (c[y] - c[r]).powi(2))
+        .fold(0.0, f64::max)
+}
+
+/// The split of a cell none of whose facets rises more than `√accept2` per
+/// cell length: of the two diagonals within it, the one with the higher
+/// floor (joining the higher pair of corners); `None` when neither is.
+fn fit_cell(c: &[f64; 4], accept2: f64) -> Option<CellSplit> {
+    let main = split_rise2(c, false) <= accept2;
+    let anti = split_rise2(c, true) <= accept2;
+    match (main, anti) {
+        (true, true) if c[1] + c[2] > c[0] + c[3] => Some(CellSplit::Anti),
+        (true, _) => Some(CellSplit::Main),
+        (false, true) => Some(CellSplit::Anti),
+        (false, false) => None,
+    }
+}
+
+/// The least lowering of one corner of the steeper triangle of a split
+/// that brings that triangle within `target` rise per cell: (corner, drop).
+///
+/// With `a = z[x] − z[r]`, `b = z[y] − z[r]` the triangle is within the limit
+/// L when `a² + b² ≤ L²`. Lowering the x corner by δ needs `|b| ≤ L` and
+/// gives `a − δ = √(L² − b²)`; the y corner likewise; lowering the
+/// right-angle corner adds δ to both: `(a + δ)² + (b + δ)² = L²`, whose
+/// smaller root is `(−(a + b) − √(2L² − (a − b)²)) / 2`. When no single
+/// corner can do it (an edge alone is steeper than allowed), the edge
+/// that is steepest for its length has its upper end brought down to the
+/// limit, and the worklist does the rest.
+fn lowering(c: &[f64; 4], anti: bool, target: f64) -> (usize, f64) {
+    let [r, x, y] = split_triangles(anti)
+        .into_iter()
+        .max_by(|s, t| {
+            let rise = |&[r, x, y]: &[usize; 3]| (c[x] - c[r]).powi(2) + (c[y] - c[r]).powi(2);
+            rise(s).total_cmp(&rise(t))
+        })
+        .unwrap_or([0, 1, 2]);
+    let (a, b) = (c[x] - c[r], c[y] - c[r]);
+    let l2 = target * target;
+    let mut best: Option<(usize, f64)> = None;
+    let mut consider = |corner: usize, drop: f64| {
+        if drop > 0.0 && drop.is_finite() && best.is_none_or(|(_, d)| drop < d) {
+            best = Some((corner, drop));
+        }
+    };
+    if b * b <= l2 {
+        consider(x, a - (l2 - b * b).sqrt());
+    }
+    if a * a <= l2 {
+        consider(y, b - (l2 - a * a).sqrt());
+    }
+    let disc = 2.0 * l2 - (a - b).powi(2);
+    if disc >= 0.0 {
+        consider(r, (-(a + b) - disc.sqrt()) / 2.0);
+    }
+    if let Some(found) = best {
+        return found;
+    }
+    // Legs may rise `target`, the hypotenuse `√2 · target`.
+    let edges = [
+        (x, r, target),
+        (y, r, target),
+        (x, y, std::f64::consts::SQRT_2 * target),
+    ];
+    let (p, q, limit) = edges
+        .into_iter()
+        .max_by(|e, f| {
+            let excess = |&(p, q, l): &(usize, usize, f64)| (c[p] - c[q]).abs() / l;
+            excess(e).total_cmp(&excess(f))
+        })
+        .unwrap_or(edges[0]);
+    let (high, low) = if c[p] > c[q] { (p, q) } else { (q, p) };
+    (
+        high,
+        (c[high] - c[low] - limit).max(f64::EPSILON * c[high].abs().max(1.0)),
+    )
 }
 
 /// Length of the ray `origin + t·dir`, 0 ≤ t ≤ `max_t`, inside `mesh`
@@ -421,16 +720,19 @@ mod tests {
     fn one_point_gives_a_flat_floor_and_walls_at_the_wall_angle() {
         let cut = cut();
         let p = Point3::new(0.0, 0.0, 15.0);
-        let f = HeightField::cone_floor(&[p], &slab(), &cut, 0.1, 1_000_000).expect("field");
+        let f = HeightField::cone_floor(&[p], &slab(), &cut, 0.1, 1_000_000, Facets::AtWallAngle)
+            .expect("field");
         // Under the point: its depth less the margin, across the mill's radius.
         for (x, y) in [(0.0, 0.0), (1.9, 0.0), (0.0, -1.9), (1.3, 1.3)] {
             let z = f.floor_at(x, y).expect("inside");
             assert!((z - (15.0 - 0.2)).abs() < 1e-9, "({x}, {y}) -> {z}");
         }
-        // 3 mm out: one mm of wall, rising at the facet-safe cot 18° / √2.
+        // 3 mm out (a node): one mm of wall, rising at cot 18° less at most
+        // the curvature slack at the rim, not at a flattened slope.
         let z = f.floor_at(3.0, 0.0).expect("inside");
-        let exact = 14.8 + cut.slope() / std::f64::consts::SQRT_2;
-        assert!((z - exact).abs() < 1e-9, "{z} vs {exact}");
+        let exact = 14.8 + cut.slope();
+        let flattest = 14.8 + cut.slope() * (1.0 - CURVATURE_SLACK * 0.1 / 2.0);
+        assert!(z <= exact && z >= flattest, "{z} vs {exact}");
         // Far out the floor is above the part: nothing is cut.
         assert!(f.floor_at(10.0, 0.0).is_none_or(|z| z >= 20.0));
     }
@@ -440,7 +742,9 @@ mod tests {
         let cut = cut();
         let a = Point3::new(-10.0, 0.0, 19.0);
         let b = Point3::new(10.0, 0.0, 19.0);
-        let f = HeightField::cone_floor(&[a, b], &slab(), &cut, 0.2, 1_000_000).expect("field");
+        let f =
+            HeightField::cone_floor(&[a, b], &slab(), &cut, 0.2, 1_000_000, Facets::AtWallAngle)
+                .expect("field");
         assert!(f.floor_at(-10.0, 0.0).expect("in") < 19.0);
         assert!(f.floor_at(10.0, 0.0).expect("in") < 19.0);
         // Half-way between them the floor is above the part's top (z = 20).
@@ -460,16 +764,21 @@ mod tests {
                 )
             })
             .collect();
-        let f = HeightField::cone_floor(&pts, &slab(), &cut, 0.25, 1_000_000).expect("field");
-        let limit = cut.slope() * (1.0 + 1e-9);
+        let f = HeightField::cone_floor(&pts, &slab(), &cut, 0.25, 1_000_000, Facets::AtWallAngle)
+            .expect("field");
+        let limit = cut.slope() * (1.0 - FACET_MARGIN / 2.0);
+        let mut steepest = 0.0f64;
         for j in 0..f.ny - 1 {
             for i in 0..f.nx - 1 {
-                for (k, t) in f.cell_triangles(i, j).iter().enumerate() {
-                    let (gx, gy) = f.gradient(t, k == 0);
+                for t in f.cell_facets(i, j).iter() {
+                    let (gx, gy) = HeightField::gradient(t);
                     assert!(gx.hypot(gy) <= limit, "cell ({i}, {j}): {}", gx.hypot(gy));
+                    steepest = steepest.max(gx.hypot(gy));
                 }
             }
         }
+        // …and the walls are at the wall angle, not flattened to be safe.
+        assert!(steepest >= 0.999 * cut.slope(), "{steepest}");
         for p in &pts {
             assert!(f.contains_in_tool(p), "{p}");
         }
@@ -484,6 +793,7 @@ mod tests {
             &cut,
             0.5,
             1_000_000,
+            Facets::AtWallAngle,
         )
         .expect("field");
         let pose = Isometry3::new(Vector3::new(5.0, 0.0, 1.0), Vector3::new(0.3, -0.2, 0.1));

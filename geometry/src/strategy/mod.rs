@@ -35,7 +35,7 @@ use crate::math::{Isometry3, Point3, Vector3};
 use crate::mesh::TriMesh;
 
 pub use checks::{PlanChecks, RegionChecks};
-pub use envelope::HeightField;
+pub use envelope::{CellSplit, Facets, HeightField};
 pub use solid::prepare_nominal;
 pub use table::{angles_for_axis, axis_for_angles};
 
@@ -433,6 +433,7 @@ fn envelope_along(
     axis: &Vector3,
     cut: &CutShape,
     cell: f64,
+    facets: Facets,
     config: &StrategyConfig,
 ) -> Option<(Isometry3, HeightField)> {
     let machine_from_tool = machine_from_tool(axis);
@@ -450,6 +451,7 @@ fn envelope_along(
         cut,
         cell,
         config.max_grid_nodes,
+        facets,
     )?;
     Some((machine_from_tool, floor))
 }
@@ -506,8 +508,15 @@ fn orient(
     let scored: Vec<Candidate> = unique
         .par_iter()
         .filter_map(|&(kind, a, b, axis)| {
-            let (mft, floor) =
-                envelope_along(nominal, points, &axis, cut, config.search_grid_mm, config)?;
+            let (mft, floor) = envelope_along(
+                nominal,
+                points,
+                &axis,
+                cut,
+                config.search_grid_mm,
+                Facets::NodesOnly,
+                config,
+            )?;
             let removed = floor.nominal_volume_above(&nominal.shape, &mft);
             Some(Candidate {
                 kind,
@@ -528,14 +537,20 @@ fn orient(
             max_deg: limits.1,
         })?;
     let axis = Vector3::from(best.access_axis);
-    let (machine_from_tool, floor) =
-        envelope_along(nominal, points, &axis, cut, config.grid_mm, config).ok_or(
-            StrategyError::NoOrientation {
-                id,
-                min_deg: limits.0,
-                max_deg: limits.1,
-            },
-        )?;
+    let (machine_from_tool, floor) = envelope_along(
+        nominal,
+        points,
+        &axis,
+        cut,
+        config.grid_mm,
+        Facets::AtWallAngle,
+        config,
+    )
+    .ok_or(StrategyError::NoOrientation {
+        id,
+        min_deg: limits.0,
+        max_deg: limits.1,
+    })?;
     Ok(Oriented {
         a_deg: best.a_deg,
         b_deg: best.b_deg,
