@@ -311,7 +311,7 @@ impl HeightField {
     /// `left = z01 − z00`, `right = z11 − z10` give the gradients (× cell) of
     /// its triangles: (bottom, right) and (top, left) for the main diagonal,
     /// (bottom, left) and (top, right) for the anti-diagonal. Of the splits
-    /// within the limit the one with the higher floor (less cut) is kept.
+    /// within the limit the one with the lower floor is kept (`fit_cell`).
     /// Where neither is (a ridge where two cones meet crosses the cell
     /// slantwise), the node whose lowering brings the steeper triangle to
     /// the limit by the least amount is lowered, and the cells around it are
@@ -579,13 +579,24 @@ fn split_rise2(c: &[f64; 4], anti: bool) -> f64 {
 }
 
 /// The split of a cell none of whose facets rises more than `√accept2` per
-/// cell length: of the two diagonals within it, the one with the higher
-/// floor (joining the higher pair of corners); `None` when neither is.
+/// cell length: of the two diagonals within it, the one with the lower
+/// floor (joining the lower pair of corners); `None` when neither is.
+///
+/// Why the lower: a cell across the rim of a floor (a mill-wide disk at one
+/// damaged point's depth) has corners on the floor and corners up the wall,
+/// and its facets lift the rim into the mill's disk, so the mill centred on
+/// the floor rests on them above it. The diagonal joining the higher pair
+/// spreads a high corner over the whole cell, the lower one over half of
+/// it. Measured on the pipeline-made die cavity (noisy scan points, a floor
+/// of many such disks): what a 4 mm mill can reach at best (the prepared
+/// surface closed by the mill's disk, on 0.025 mm) is 0.248 mm above the
+/// prepared part with the lower diagonal, 0.267 mm with the higher; the
+/// generated cavity's A grows by 0.2 mm³ (0.05 %).
 fn fit_cell(c: &[f64; 4], accept2: f64) -> Option<CellSplit> {
     let main = split_rise2(c, false) <= accept2;
     let anti = split_rise2(c, true) <= accept2;
     match (main, anti) {
-        (true, true) if c[1] + c[2] > c[0] + c[3] => Some(CellSplit::Anti),
+        (true, true) if c[1] + c[2] < c[0] + c[3] => Some(CellSplit::Anti),
         (true, _) => Some(CellSplit::Main),
         (false, true) => Some(CellSplit::Anti),
         (false, false) => None,
