@@ -226,6 +226,76 @@ pub(crate) fn plan(
             .collect();
         ops.push(Op::Comment(format!("finish floors from z={z_floor:.3}")));
         rows(&mut ops, &finish, z_floor, &field, finish_row_step, stats);
+        // Rest machining. A floor only as wide as the cutter (the floor of
+        // the cone at one damaged point: a scanned cavity's floor is many of
+        // them, at the depths of its noisy points) is reached only with the
+        // cutter centred on it: off centre by e the cutter rests on the
+        // wall, e · cot θ higher (0.3 mm for e = 0.1 mm at 18°), so neither
+        // a raster row (up to half a row step away) nor a z-level contour
+        // (only at its levels) finishes it; on a pipeline-made die cavity
+        // they left 0.35 mm. So the passes so far run on the stock (the
+        // twin's dexel sweep), and wherever they leave more than
+        // `rest_target` above the prepared part the cutter is sent, on a
+        // short pass, to the centre within its radius where it comes down
+        // lowest, found to 1 µm on the exact drop-cutter height: the best
+        // any cutter can do there (the prepared surface closed by the
+        // cutter's disk). A spot's pass moves the cutter over its
+        // neighbours too: a few rounds, each on what the ones before left.
+        // The terraces the wall contours leave between their levels are up
+        // to a finishing step high by design: rest machining goes after
+        // what stands above them, well inside the leftover bar (the
+        // step-down).
+        let rest_target = mc.finish_step_down_mm;
+        let mut machined = stock.clone();
+        let mut at: Option<Point3> = None;
+        let mut simulated = 0;
+        for _round in 0..3 {
+            for op in &ops[simulated..] {
+                match op {
+                    Op::Rapid(p) | Op::Feed(p, _) => {
+                        let from = at.unwrap_or(*p);
+                        super::verify::sweep(&mut machined, &from, p, radius);
+                        at = Some(*p);
+                    }
+                    Op::SafeZ => at = at.map(|p| Point3::new(p.x, p.y, z_clear)),
+                    _ => {}
+                }
+            }
+            simulated = ops.len();
+            let spots = rest_positions(
+                &g,
+                &finish,
+                &machined,
+                &prepared_top,
+                &footprint,
+                radius,
+                rest_target,
+            );
+            if spots.is_empty() {
+                break;
+            }
+            stats.mill_spot_passes += spots.len();
+            ops.push(Op::Comment(format!(
+                "rest machining: {} spots",
+                spots.len()
+            )));
+            for (x, y) in spots {
+                let half = g.cell;
+                let path = [(x - half, y), (x, y), (x + half, y)];
+                // Enter just above what the passes so far left under the
+                // cutter (a rapid may not touch it).
+                let left = max_in_disk(&machined, x - half, y, radius + half);
+                let spot_pass = Pass {
+                    entry_above: (left - finish.at(x - half, y)).max(0.0) + 0.05,
+                    ..pass
+                };
+                if spot_pass.emit(&mut ops, &path, z_floor, &finish) {
+                    stats.mill_passes += 1;
+                } else {
+                    stats.mill_skipped_passes += 1;
+                }
+            }
+        }
     }
     ops.push(Op::SafeZ);
     // The next region's table move runs with the spindle stopped.
@@ -233,6 +303,131 @@ pub(crate) fn plan(
     Ok(ops)
 }
 
+/// For every sample of the footprint where `machined` stands more than
+/// `target` above `prepared`, the cutter centre within `radius`
+/// of it where the cutter comes down lowest (best sample, then a pattern
+/// search on the exact height kept within the radius), when that is lower
+/// than what is left; nearly coincident centres merged.
+fn rest_positions(
+    g: &Grid,
+    clamp: &Clamp,
+    machined: &Grid,
+    prepared: &Grid,
+    footprint: &[bool],
+    radius: f64,
+    target: f64,
+) -> Vec<(f64, f64)> {
+    let (nx, ny) = (g.nx, g.ny);
+    let left: Vec<usize> = (0..nx * ny)
+        .filter(|&k| {
+            footprint[k] && prepared.v[k].is_finite() && machined.v[k] - prepared.v[k] > target
+        })
+        .collect();
+    let reach = (radius / g.cell).floor() as isize;
+    let f = &clamp.field.v;
+    let found: Vec<Option<(f64, f64)>> = left
+        .par_iter()
+        .map(|&k| {
+            let (i, j) = ((k % nx) as isize, (k / nx) as isize);
+            let (px, py) = g.xy(i as usize, j as usize);
+            let within = (radius - 1e-3).max(0.0);
+            let mut best = (f64::INFINITY, 0usize);
+            for dj in -reach..=reach {
+                for di in -reach..=reach {
+                    let (a, b) = (i + di, j + dj);
+                    if a < 0 || b < 0 || a >= nx as isize || b >= ny as isize {
+                        continue;
+                    }
+                    // Strictly inside: the cutter must cover the sample
+                    // beyond rounding.
+                    if ((di * di + dj * dj) as f64).sqrt() * g.cell > within {
+                        continue;
+                    }
+                    let n = b as usize * nx + a as usize;
+                    if f[n] < best.0 {
+                        best = (f[n], n);
+                    }
+                }
+            }
+            if !best.0.is_finite() {
+                return None;
+            }
+            let (mut x, mut y) = g.xy(best.1 % nx, best.1 / nx);
+            let mut h = best.0;
+            let mut step = g.cell / 2.0;
+            while step > 1e-3 {
+                let mut moved = false;
+                for (dx, dy) in COMPASS {
+                    let (cx, cy) = (x + dx * step, y + dy * step);
+                    if (cx - px).hypot(cy - py) > within {
+                        continue;
+                    }
+                    let hc = clamp.at(cx, cy);
+                    if hc < h {
+                        (x, y, h) = (cx, cy, hc);
+                        moved = true;
+                    }
+                }
+                if !moved {
+                    step /= 2.0;
+                }
+            }
+            (h < machined.v[k] - 0.01).then_some((x, y))
+        })
+        .collect();
+    let mut out: Vec<(f64, f64)> = Vec::new();
+    for (x, y) in found.into_iter().flatten() {
+        if !out.iter().any(|&(a, b)| (a - x).hypot(b - y) < 0.02) {
+            out.push((x, y));
+        }
+    }
+    out
+}
+
+/// Highest value of `h` within `radius` of (x, y).
+fn max_in_disk(h: &Grid, x: f64, y: f64, radius: f64) -> f64 {
+    let mut best = f64::NEG_INFINITY;
+    if let (Some((i0, i1)), Some((j0, j1))) = (
+        h.range_x(x - radius, x + radius),
+        h.range_y(y - radius, y + radius),
+    ) {
+        for j in j0..=j1 {
+            for i in i0..=i1 {
+                let (qx, qy) = h.xy(i, j);
+                if (qx - x).powi(2) + (qy - y).powi(2) <= radius * radius {
+                    best = best.max(h.at(i, j));
+                }
+            }
+        }
+    }
+    best
+}
+
+/// Eight directions of a pattern search.
+const COMPASS: [(f64, f64); 8] = [
+    (1.0, 0.0),
+    (-1.0, 0.0),
+    (0.0, 1.0),
+    (0.0, -1.0),
+    (
+        std::f64::consts::FRAC_1_SQRT_2,
+        std::f64::consts::FRAC_1_SQRT_2,
+    ),
+    (
+        -std::f64::consts::FRAC_1_SQRT_2,
+        std::f64::consts::FRAC_1_SQRT_2,
+    ),
+    (
+        std::f64::consts::FRAC_1_SQRT_2,
+        -std::f64::consts::FRAC_1_SQRT_2,
+    ),
+    (
+        -std::f64::consts::FRAC_1_SQRT_2,
+        -std::f64::consts::FRAC_1_SQRT_2,
+    ),
+];
+
+#[derive(Clone, Copy)]
 struct Pass {
     z_clear: f64,
     /// Ramps start this far above the level: above what the level above left.
@@ -250,7 +445,11 @@ impl Pass {
     /// Returns false (and emits nothing) for a path too short to ramp on.
     fn emit(&self, ops: &mut Vec<Op>, path: &[(f64, f64)], z: f64, clamp: &Clamp) -> bool {
         let zc = |p: (f64, f64)| z.max(clamp.at(p.0, p.1));
-        let pts = refine(&densify(path, self.spacing), &zc);
+        let mut pts = refine(&densify(path, self.spacing), &zc);
+        // Samples closer than the post's 0.1 µm resolution (a contour
+        // through a grid sample crosses two cell edges at the same point)
+        // would post as a vertical move: a plunge where it descends.
+        pts.dedup_by(|b, a| dist(*a, *b) < 1e-4);
         let length: f64 = pts.windows(2).map(|w| dist(w[0], w[1])).sum();
         if length < 0.05 {
             return false;
@@ -302,8 +501,14 @@ impl Pass {
                     pts[at].0 + (pts[next].0 - pts[at].0) * t,
                     pts[at].1 + (pts[next].1 - pts[at].1) * t,
                 );
-                let zl = z.max(clamp.at(x, y));
-                ramp.push(Point3::new(x, y, zl));
+                // A ramp that reaches the cut at the span's end (t = 1 up to
+                // rounding) goes straight on: a second point on the same
+                // spot, posted to 4 decimals, would be a vertical feed of a
+                // few 0.1 µm into material, i.e. a plunge.
+                if dist((x, y), pts[next]) > 1e-4 {
+                    let zl = z.max(clamp.at(x, y));
+                    ramp.push(Point3::new(x, y, zl));
+                }
                 // Finish the span at cut height.
                 ramp.push(cut[next]);
                 at = next;

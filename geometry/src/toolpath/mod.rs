@@ -472,6 +472,11 @@ pub struct RegionStats {
     pub mill_passes: usize,
     /// Passes too short to enter with a ramp; left for the twin to report.
     pub mill_skipped_passes: usize,
+    /// Rest-machining passes: short finishing passes through the cutter
+    /// centres that alone reach what the other passes left above the
+    /// finishing step (the floors of mill-wide cones).
+    #[serde(default)]
+    pub mill_spot_passes: usize,
     pub deposit_layers: usize,
     pub deposit_beads: usize,
     /// Enclosed volume of the region's deposit mesh, mm³.

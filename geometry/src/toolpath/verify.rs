@@ -247,7 +247,7 @@ struct MillSim<'a> {
 /// Lowers the height field under a flat cylinder of radius `r` swept from
 /// `a` to `b` (tip positions, z linear along the move); returns the largest
 /// depth removed and the volume, mm / mm³.
-fn sweep(h: &mut Grid, a: &Point3, b: &Point3, r: f64) -> (f64, f64) {
+pub(crate) fn sweep(h: &mut Grid, a: &Point3, b: &Point3, r: f64) -> (f64, f64) {
     let (x0, x1) = (a.x.min(b.x) - r, a.x.max(b.x) + r);
     let (y0, y1) = (a.y.min(b.y) - r, a.y.max(b.y) + r);
     let (Some((i0, i1)), Some((j0, j1))) = (h.range_x(x0, x1), h.range_y(y0, y1)) else {
