@@ -2,10 +2,11 @@
 //! orientation search, both meshes (and the per-run checks) of
 //! `strategy::plan` on the die with two damage sites, the damaged points
 //! sampled densely on the true damaged surface. Goal: ≤ 1.0 s on the 2-core
-//! reference machine. Measured: 752 ms (719–790 ms) and 798 ms (754–841 ms)
-//! for 103,595 points with walls at the true 18°, against 762 / 821 ms for
-//! the walls flattened to 24.7° in alternating runs, on the shared 2-core
-//! box under load from other builds (load average ~11–12).
+//! reference machine. Measured: 754 ms (625–876 ms) for 103,595 points with
+//! walls at the true 18° and the lower diagonal at floor rims (load average
+//! ~11); before, 752 ms (719–790 ms) and 798 ms (754–841 ms), against
+//! 762 / 821 ms for the walls flattened to 24.7° in alternating runs; all on
+//! the shared 2-core box under load from other builds.
 //!
 //! `MENDCELL_BENCH_POINTS` overrides the number of points.
 
