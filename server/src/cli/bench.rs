@@ -238,13 +238,26 @@ async fn stream(
         )?,
     }
     if let (Some(first), Some(last)) = (first, last_sent) {
-        let (samples, empty, late) =
-            trace_summary(&sim_stats, first + Duration::from_secs(1), last);
+        let from = first + Duration::from_secs(1);
+        let t = trace_summary(&sim_stats, from, last);
         writeln!(
             out,
-            "  buffer empty in {empty} of {samples} samples after the first second; the simulator's 1 ms clock ticked > 4 ms late {late} times (the box did not run it); load average {}",
-            load_average()
+            "  buffer empty in {} of {} samples after the first second: {} right after the simulator's 1 ms clock ticked > {LATE_MS} ms late (the box did not run it), {} with it on time",
+            t.empty, t.samples, t.empty_after_late_tick, t.empty - t.empty_after_late_tick
         )?;
+        writeln!(
+            out,
+            "  simulator clock: {} ticks > {LATE_MS} ms late, longest gap {:.1} ms",
+            t.late_ticks, t.longest_gap_ms
+        )?;
+        if let Some(rt) = round_trip_summary(&sim_stats, from, last) {
+            writeln!(
+                out,
+                "  host round trip (simulator's write to the host's next bytes, pty and both schedulers included): p50 {:.2} ms, p99 {:.2} ms, max {:.1} ms; {} of {} over {LATE_MS} ms",
+                rt.p50_ms, rt.p99_ms, rt.max_ms, rt.over, rt.count
+            )?;
+        }
+        writeln!(out, "  load average {}", load_average())?;
     }
     writeln!(
         out,
@@ -269,21 +282,78 @@ async fn stream(
     Ok(())
 }
 
-/// Fill samples between `from` and `to`, how many found the buffer empty,
-/// and how many came more than 4 ms after the one before (the simulator
-/// samples every 1 ms tick: a longer gap is the box not running it).
-fn trace_summary(stats: &SimStats, from: Instant, to: Instant) -> (usize, usize, usize) {
+/// A tick this much later than the one before means the box did not run
+/// the simulator (it ticks every 1 ms).
+const LATE_MS: u64 = 4;
+
+struct TraceSummary {
+    samples: usize,
+    empty: usize,
+    /// Empty samples taken right after a late tick.
+    empty_after_late_tick: usize,
+    late_ticks: usize,
+    longest_gap_ms: f64,
+}
+
+/// The fill samples between `from` and `to`: how many found the buffer
+/// empty, and how many of those came right after a late tick (the
+/// simulator samples every 1 ms tick: a longer gap is the box not running
+/// it, and the machine time it catches up ran with no host either).
+fn trace_summary(stats: &SimStats, from: Instant, to: Instant) -> TraceSummary {
     let inside: Vec<_> = stats
         .fill_trace
         .iter()
         .filter(|(t, _, _)| *t >= from && *t <= to)
         .collect();
-    let empty = inside.iter().filter(|(_, fill, _)| *fill == 0).count();
-    let late = inside
-        .windows(2)
-        .filter(|w| w[1].0.duration_since(w[0].0) > Duration::from_millis(4))
-        .count();
-    (inside.len(), empty, late)
+    let late = Duration::from_millis(LATE_MS);
+    let mut summary = TraceSummary {
+        samples: inside.len(),
+        empty: inside.iter().filter(|(_, fill, _)| *fill == 0).count(),
+        empty_after_late_tick: 0,
+        late_ticks: 0,
+        longest_gap_ms: 0.0,
+    };
+    for w in inside.windows(2) {
+        let gap = w[1].0.duration_since(w[0].0);
+        summary.longest_gap_ms = summary.longest_gap_ms.max(gap.as_secs_f64() * 1e3);
+        if gap > late {
+            summary.late_ticks += 1;
+            if w[1].1 == 0 {
+                summary.empty_after_late_tick += 1;
+            }
+        }
+    }
+    summary
+}
+
+struct RoundTrips {
+    count: usize,
+    over: usize,
+    p50_ms: f64,
+    p99_ms: f64,
+    max_ms: f64,
+}
+
+/// The host's round trips between `from` and `to`.
+fn round_trip_summary(stats: &SimStats, from: Instant, to: Instant) -> Option<RoundTrips> {
+    let mut ms: Vec<f64> = stats
+        .round_trips
+        .iter()
+        .filter(|(t, _)| *t >= from && *t <= to)
+        .map(|(_, d)| d.as_secs_f64() * 1e3)
+        .collect();
+    if ms.is_empty() {
+        return None;
+    }
+    ms.sort_by(f64::total_cmp);
+    let at = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
+    Some(RoundTrips {
+        count: ms.len(),
+        over: ms.iter().filter(|&&v| v > LATE_MS as f64).count(),
+        p50_ms: at(0.5),
+        p99_ms: at(0.99),
+        max_ms: ms[ms.len() - 1],
+    })
 }
 
 /// The 1, 5 and 15 minute load averages (other builds share this box).

@@ -38,8 +38,75 @@ const DEVICE: &str = "grbl";
 type Ack = oneshot::Sender<Result<(), HardwareError>>;
 
 enum Req {
-    Line { text: String, ack: Ack },
+    Line {
+        text: String,
+        ack: Ack,
+    },
+    /// A run of lines with one answer (a program's moves and its closing
+    /// `G4 P0`): the serving task refills the RX buffer from it on every
+    /// `ok` by itself, with no round trip through the task that planned
+    /// them.
+    Batch {
+        lines: Vec<String>,
+        batch: Arc<BatchAck>,
+    },
     Realtime(u8),
+}
+
+/// The one answer of a [`Req::Batch`]: `Ok` once grbl acknowledged its last
+/// line, or the first `error:N` / link loss / reset, after which its unsent
+/// lines are dropped.
+struct BatchAck {
+    ack: Mutex<Option<Ack>>,
+    /// When the last line went to the transport.
+    written_all: Mutex<Option<Instant>>,
+}
+
+impl BatchAck {
+    fn new(ack: Ack) -> BatchAck {
+        BatchAck {
+            ack: Mutex::new(Some(ack)),
+            written_all: Mutex::new(None),
+        }
+    }
+}
+
+/// Who waits for a line's `ok` / `error:N`.
+enum Waiter {
+    Line(Ack),
+    Batch { batch: Arc<BatchAck>, last: bool },
+}
+
+impl Waiter {
+    fn answer(self, result: Result<(), HardwareError>) {
+        match self {
+            Waiter::Line(ack) => {
+                let _ = ack.send(result);
+            }
+            Waiter::Batch { batch, last } => {
+                if last || result.is_err() {
+                    if let Some(ack) = lock(&batch.ack).take() {
+                        let _ = ack.send(result);
+                    }
+                }
+            }
+        }
+    }
+
+    /// A line of a batch that has answered already (an earlier line failed)
+    /// or whose caller gave up (abort, alarm, link loss): not sent.
+    fn dropped(&self) -> bool {
+        match self {
+            Waiter::Line(_) => false,
+            Waiter::Batch { batch, .. } => lock(&batch.ack).as_ref().is_none_or(|a| a.is_closed()),
+        }
+    }
+
+    fn written(&self, at: Instant) {
+        if let Waiter::Batch { batch, last: true } = self {
+            *lock(&batch.written_all) = Some(at);
+        }
+    }
 }
 
 struct Shared {
@@ -252,37 +319,28 @@ impl Inner {
         (abort_gen, link_gen): (u64, u64),
         lines_sent: &mut u64,
     ) -> Result<(), HardwareError> {
-        let mut acks: VecDeque<oneshot::Receiver<Result<(), HardwareError>>> = VecDeque::new();
-        let mut writer = LineWriter::default();
-        for block in blocks {
-            self.check_run(abort_gen, link_gen)?;
-            let mut text = String::with_capacity(48);
-            writer.line(block, &mut text);
-            acks.push_back(self.send_line(text).await?);
-            *lines_sent += 1;
-            while let Some(front) = acks.front_mut() {
-                match front.try_recv() {
-                    Ok(r) => {
-                        r?;
-                        acks.pop_front();
-                    }
-                    Err(oneshot::error::TryRecvError::Empty) => break,
-                    Err(_) => return Err(not_connected(DEVICE, "link lost during the program")),
-                }
-            }
-        }
+        self.check_run(abort_gen, link_gen)?;
+        let mut lines: Vec<String> = run_lines(blocks).collect();
+        // G4 P0 is answered once the planner is empty: the run has finished.
+        lines.push("G4P0".to_owned());
+        let count = lines.len() as u64;
+        let (ack, rx) = oneshot::channel();
+        let batch = Arc::new(BatchAck::new(ack));
+        self.tx
+            .send(Req::Batch {
+                lines,
+                batch: batch.clone(),
+            })
+            .await
+            .map_err(|_| not_connected(DEVICE, "driver stopped"))?;
+        let result = self.wait_ack(rx, abort_gen, link_gen).await;
+        *lines_sent += count;
         {
             let mut stats = lock(&self.stats);
-            stats.last_sent = Some(Instant::now());
+            stats.last_sent = *lock(&batch.written_all);
             stats.lines_sent = *lines_sent;
         }
-        // G4 P0 is answered once the planner is empty: the run has finished.
-        let drained = self.send_line("G4P0".to_owned()).await?;
-        *lines_sent += 1;
-        for rx in acks {
-            self.wait_ack(rx, abort_gen, link_gen).await?;
-        }
-        self.wait_ack(drained, abort_gen, link_gen).await
+        result
     }
 
     async fn sync_event(
@@ -508,6 +566,9 @@ async fn supervise<T: Transport>(
                 req = rx.recv() => match req {
                     None => return,
                     Some(Req::Line { ack, .. }) => { let _ = ack.send(Err(not_connected(DEVICE, why.clone()))); }
+                    Some(Req::Batch { batch, .. }) => {
+                        Waiter::Batch { batch, last: true }.answer(Err(not_connected(DEVICE, why.clone())));
+                    }
                     Some(Req::Realtime(_)) => {}
                 },
             }
@@ -524,8 +585,8 @@ async fn serve<T: Transport>(
 ) -> Option<String> {
     let rx_size = shared.settings.grbl_rx_buffer;
     let (mut rd, mut wr) = tokio::io::split(transport);
-    let mut queue: VecDeque<(String, Ack)> = VecDeque::new();
-    let mut inflight: VecDeque<(usize, Ack)> = VecDeque::new();
+    let mut queue: VecDeque<(String, Waiter)> = VecDeque::new();
+    let mut inflight: VecDeque<(usize, Waiter)> = VecDeque::new();
     let mut inflight_bytes = 0usize;
     let mut partial: Vec<u8> = Vec::new();
     let mut buf = vec![0u8; 8192];
@@ -540,14 +601,14 @@ async fn serve<T: Transport>(
     // empty again.
     let mut resync = false;
     let started = Instant::now();
-    let fail_all = |queue: &mut VecDeque<(String, Ack)>,
-                    inflight: &mut VecDeque<(usize, Ack)>,
+    let fail_all = |queue: &mut VecDeque<(String, Waiter)>,
+                    inflight: &mut VecDeque<(usize, Waiter)>,
                     err: HardwareError| {
-        for (_, ack) in queue.drain(..) {
-            let _ = ack.send(Err(err.clone()));
+        for (_, waiter) in queue.drain(..) {
+            waiter.answer(Err(err.clone()));
         }
-        for (_, ack) in inflight.drain(..) {
-            let _ = ack.send(Err(err.clone()));
+        for (_, waiter) in inflight.drain(..) {
+            waiter.answer(Err(err.clone()));
         }
     };
     // First contact: ask for a status report; the link is up when one comes.
@@ -559,21 +620,34 @@ async fn serve<T: Transport>(
         // Character counting: send what fits in the RX buffer.
         if online && !resync {
             out.clear();
-            while let Some((text, _)) = queue.front() {
+            let mut written = 0;
+            while let Some((text, waiter)) = queue.front() {
+                if waiter.dropped() {
+                    queue.pop_front();
+                    continue;
+                }
                 let len = text.len() + 1;
                 if inflight_bytes + len > rx_size && !inflight.is_empty() {
                     break;
                 }
-                let Some((text, ack)) = queue.pop_front() else {
+                let Some((text, waiter)) = queue.pop_front() else {
                     break;
                 };
                 out.extend_from_slice(text.as_bytes());
                 out.push(b'\n');
                 inflight_bytes += len;
-                inflight.push_back((len, ack));
+                inflight.push_back((len, waiter));
+                written += 1;
             }
             if !out.is_empty() {
-                if let Err(e) = wr.write_all(&out).await {
+                // Everything that fits goes out in one write: one wake-up
+                // of the controller side per refill, not one per line.
+                let result = wr.write_all(&out).await;
+                let now = Instant::now();
+                for (_, waiter) in inflight.iter().rev().take(written) {
+                    waiter.written(now);
+                }
+                if let Err(e) = result {
                     let why = format!("write failed: {e}");
                     fail_all(
                         &mut queue,
@@ -618,7 +692,7 @@ async fn serve<T: Transport>(
                         if resync {
                             continue;
                         }
-                        let Some((len, ack)) = inflight.pop_front() else {
+                        let Some((len, waiter)) = inflight.pop_front() else {
                             tracing::warn!("grbl sent {line:?} with no line outstanding");
                             continue;
                         };
@@ -632,7 +706,7 @@ async fn serve<T: Transport>(
                                 detail: format!("{line}: {}", error_text(code)),
                             })
                         };
-                        let _ = ack.send(result);
+                        waiter.answer(result);
                     } else if line.starts_with('<') {
                         match parse_status(&line) {
                             Some(report) => {
@@ -700,13 +774,26 @@ async fn serve<T: Transport>(
                     }
                 }
             }
-            req = rx.recv(), if queue.len() < 64 => match req {
+            // No gate on the queue's length: realtime bytes (hold, reset)
+            // must always get through, and batches are one request each.
+            req = rx.recv() => match req {
                 None => return None,
                 Some(Req::Line { text, ack }) => {
                     if online {
-                        queue.push_back((text, ack));
+                        queue.push_back((text, Waiter::Line(ack)));
                     } else {
                         let _ = ack.send(Err(not_connected(DEVICE, "not connected yet")));
+                    }
+                }
+                Some(Req::Batch { lines, batch }) => {
+                    if online {
+                        let last = lines.len().saturating_sub(1);
+                        queue.extend(lines.into_iter().enumerate().map(|(i, text)| {
+                            (text, Waiter::Batch { batch: batch.clone(), last: i == last })
+                        }));
+                    } else {
+                        Waiter::Batch { batch, last: true }
+                            .answer(Err(not_connected(DEVICE, "not connected yet")));
                     }
                 }
                 Some(Req::Realtime(byte)) => {

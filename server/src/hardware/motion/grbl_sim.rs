@@ -54,6 +54,8 @@ enum Wait {
 pub struct GrblModel {
     settings: MotionSettings,
     rx: Vec<u8>,
+    /// Scratch for the line being read (no allocation per line).
+    scratch: String,
     planner: VecDeque<(Block, bool)>,
     cur: Option<Exec>,
     /// Speed the next block must start at.
@@ -76,6 +78,7 @@ impl GrblModel {
         GrblModel {
             settings: settings.clone(),
             rx: Vec::new(),
+            scratch: String::new(),
             planner: VecDeque::new(),
             cur: None,
             carry: 0.0,
@@ -183,29 +186,44 @@ impl GrblModel {
         out.extend_from_slice(format!("ALARM:{code}\r\n").as_bytes());
     }
 
+    /// Takes the next RX line (upper case, blanks removed) into `scratch`;
+    /// false when RX holds no complete line.
+    fn read_line(&mut self) -> bool {
+        loop {
+            let Some(end) = self.rx.iter().position(|&b| b == b'\n' || b == b'\r') else {
+                return false;
+            };
+            self.scratch.clear();
+            for &b in &self.rx[..end] {
+                if !b.is_ascii_whitespace() {
+                    // Non-ASCII bytes stay visible and fail the parse (error:1).
+                    self.scratch.push(char::from(b.to_ascii_uppercase()));
+                }
+            }
+            self.rx.drain(..=end);
+            if !self.scratch.is_empty() {
+                return true;
+            }
+        }
+    }
+
     /// Parses and runs RX lines while the planner has room.
     fn pump(&mut self, out: &mut Vec<u8>) {
         loop {
             if self.wait.is_some() || self.buffered() >= self.settings.grbl_planner_blocks {
                 return;
             }
-            let Some(end) = self.rx.iter().position(|&b| b == b'\n' || b == b'\r') else {
+            if !self.read_line() {
                 return;
-            };
-            let raw: Vec<u8> = self.rx.drain(..=end).collect();
-            let line: String = String::from_utf8_lossy(&raw[..raw.len() - 1])
-                .chars()
-                .filter(|c| !c.is_whitespace())
-                .collect::<String>()
-                .to_ascii_uppercase();
-            if line.is_empty() {
-                continue;
             }
+            let line = std::mem::take(&mut self.scratch);
             match self.execute(&line) {
                 Ok(true) => out.extend_from_slice(b"ok\r\n"),
                 Ok(false) => {} // answered later (G4, $H)
                 Err(code) => out.extend_from_slice(format!("error:{code}\r\n").as_bytes()),
             }
+            // The buffer (and its capacity) serves the next line.
+            self.scratch = line;
         }
     }
 
@@ -368,10 +386,13 @@ impl GrblModel {
         };
         let jd = self.settings.junction_deviation_mm;
         let mut next_entry = 0.0;
-        let queued: Vec<Block> = self.planner.iter().map(|(b, _)| *b).collect();
-        for k in (0..queued.len()).rev() {
-            let prev = if k == 0 { &block } else { &queued[k - 1] };
-            let b = &queued[k];
+        for k in (0..self.planner.len()).rev() {
+            let prev = if k == 0 {
+                &block
+            } else {
+                &self.planner[k - 1].0
+            };
+            let b = &self.planner[k].0;
             let reach = (next_entry * next_entry + 2.0 * b.accel * b.length).sqrt();
             next_entry = junction_speed(prev, b, jd).min(b.v_max).min(reach);
         }

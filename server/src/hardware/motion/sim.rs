@@ -42,6 +42,10 @@ pub struct SimStats {
     /// (wall time, buffered segments, segments executed) sampled every tick
     /// while moving.
     pub fill_trace: Vec<(Instant, usize, u64)>,
+    /// (wall time of the host's answer, how long after the simulator's last
+    /// write it came): the host's round trip over the link, pty and both
+    /// schedulers included, e.g. from a grbl `ok` to the refill it frees.
+    pub round_trips: Vec<(Instant, Duration)>,
 }
 
 impl SimStats {
@@ -183,6 +187,8 @@ async fn serve<D: SimDevice>(
     let mut buf = vec![0u8; 16384];
     let mut out: Vec<u8> = Vec::with_capacity(16384);
     let mut last = Instant::now();
+    // When the simulator last wrote to the host, until the host answers.
+    let mut wrote_at: Option<Instant> = None;
     let mut tick = tokio::time::interval(Duration::from_millis(1));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     lock(&device).on_plug(&mut out);
@@ -192,6 +198,7 @@ async fn serve<D: SimDevice>(
                 if p.master.write_all(&out).await.is_err() {
                     // Nobody has the port open; drop what was said.
                 }
+                wrote_at = wrote_at.or(Some(Instant::now()));
             }
             out.clear();
         }
@@ -210,6 +217,9 @@ async fn serve<D: SimDevice>(
                         let dt = now.duration_since(last).as_secs_f64();
                         last = now;
                         let mut device = lock(&device);
+                        if let Some(at) = wrote_at.take() {
+                            device.stats().round_trips.push((now, now.duration_since(at)));
+                        }
                         device.tick(dt * time_scale, now, &mut out);
                         if !silent {
                             device.on_input(&buf[..n], &mut out);
