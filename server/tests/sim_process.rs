@@ -248,10 +248,17 @@ async fn the_daemon_runs_on_mendcell_sim_and_a_killed_simulator_latches_the_cell
             all_connected,
         )
         .await;
+    // Every device is a simulator in another process, and the snapshot
+    // says so: ptys for the serial devices, `mendcell sim`'s shim.
     assert_eq!(
-        status["hardware"], "hardware",
-        "no device is in-process: {status:#}"
+        status["hardware"], "sim-process",
+        "no device is in-process, all are simulated: {status:#}"
     );
+    let devices = &status["snapshot"]["devices"];
+    assert_eq!(devices["motion"]["link"], "pty", "{devices:#}");
+    assert_eq!(devices["torch"]["link"], "pty", "{devices:#}");
+    assert_eq!(devices["scanner"]["link"], "http", "{devices:#}");
+    assert_eq!(devices["scanner"]["simulated"], true, "{devices:#}");
     assert_eq!(status["snapshot"]["scanner"]["device"], "PhoXi-sim");
     let (code, body) = c.post("/api/v1/cell/reset").await;
     assert_eq!(code, 200, "{body}");
@@ -441,4 +448,153 @@ fn demo_once_runs_the_bundled_job_to_printed() {
         "the report has its validation table: {report:#}"
     );
     assert!(out_dir.join(format!("job-{id}-report.html")).is_file());
+}
+
+/// Killing `mendcell sim` while a deposition program burns the arc: the
+/// daemon's cell (the same `CellRuntime` the daemon builds, pointed at the
+/// simulator's ptys and shim) must turn the arc off first and then stop
+/// motion, both within 300 ms of the kill (issue #7, "Faults"), fail the
+/// program with the reason, reconnect when the simulator comes back, and
+/// stay latched: nothing resumes or re-arms by itself.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn killing_mendcell_sim_mid_deposition_turns_the_arc_off_before_motion_stops_and_stays_latched(
+) {
+    use mendcell::hardware::cell::ProgramKind;
+    use mendcell::hardware::runtime::CellRuntime;
+    use mendcell::hardware::{CellSnapshot, MotionState};
+
+    let dir = tempfile::tempdir().unwrap();
+    let sim_config = dir.path().join("sim.toml");
+    // Real time: the pass below takes seconds, so the kill lands mid-pass.
+    std::fs::write(&sim_config, "[motion]\ntime_scale = 1.0\n").unwrap();
+    let links = dir.path().join("links");
+    let sim = spawn_sim(&sim_config, &links, "127.0.0.1:0");
+    let settings = daemon_settings(&sim.snippet, &dir.path().join("data"));
+    let scanner_url = settings.scanner.url.clone();
+    let (events, _) = tokio::sync::broadcast::channel(1024);
+    let runtime = std::sync::Arc::new(
+        CellRuntime::start(&settings, events, &dir.path().join("run"))
+            .await
+            .expect("the daemon's cell starts on mendcell sim"),
+    );
+    let cell = runtime.cell().clone();
+    let mut snapshots = runtime.snapshot();
+    let base = runtime.snapshot();
+    let wait_for = |what: &'static str, limit: Duration, ok: fn(&CellSnapshot) -> bool| {
+        let mut rx = base.clone();
+        async move {
+            let deadline = tokio::time::Instant::now() + limit;
+            loop {
+                if ok(&rx.borrow_and_update()) {
+                    return rx.borrow().clone();
+                }
+                match tokio::time::timeout_at(deadline, rx.changed()).await {
+                    Ok(Ok(())) => {}
+                    _ => panic!("{what} not seen within {limit:?}: {:#?}", *rx.borrow()),
+                }
+            }
+        }
+    };
+    let connected =
+        |s: &CellSnapshot| s.motion.connected && s.torch.connected && s.scanner.connected;
+    let snap = wait_for("all devices connected", Duration::from_secs(30), connected).await;
+    assert_eq!(snap.kind, "sim-process", "{:#?}", snap.devices);
+    cell.reset("test").await.expect("reset");
+
+    // Gas, pilot, arc, then a 40 mm pass at 5 mm/s.
+    let program =
+        "G21 G90\nM102 P20\nM103 P20\nM106\nM104\nM100\nG1 X40 F300\nM101\nM105\nM107\nM30\n";
+    let run = {
+        let cell = cell.clone();
+        tokio::spawn(async move {
+            cell.run_program("deposit-test", Some(1), program, ProgramKind::Deposit)
+                .await
+        })
+    };
+    wait_for(
+        "the arc burning in the pass",
+        Duration::from_secs(30),
+        |s| s.torch.arc && s.motion.state == MotionState::Running,
+    )
+    .await;
+    let before = cell.safe_state_log().len();
+    let killed = std::time::Instant::now();
+    drop(sim);
+
+    let result = tokio::time::timeout(Duration::from_secs(10), run)
+        .await
+        .expect("the program ends after the kill")
+        .unwrap();
+    let why = result.expect_err("the program fails").to_string();
+    eprintln!("program failed: {why}");
+    assert!(
+        why.contains("link") || why.contains("connected"),
+        "the failure names the lost link: {why}"
+    );
+    let log = cell.safe_state_log();
+    let first = log
+        .get(before)
+        .unwrap_or_else(|| panic!("no safe state ran after the kill: {log:#?}"));
+    let step = |what: &str| {
+        first
+            .steps
+            .iter()
+            .find(|s| s.what == what)
+            .unwrap_or_else(|| panic!("no {what} step: {first:#?}"))
+    };
+    let (arc, motion) = (step("arc off"), step("motion stop"));
+    let ms = |t: std::time::Instant| t.duration_since(killed).as_secs_f64() * 1e3;
+    eprintln!(
+        "safe state after the kill ({}): arc off {:.0}–{:.0} ms, motion stop {:.0}–{:.0} ms",
+        first.why,
+        ms(arc.started),
+        ms(arc.finished),
+        ms(motion.started),
+        ms(motion.finished)
+    );
+    assert!(
+        arc.finished <= motion.started,
+        "arc off strictly before motion stop: {first:#?}"
+    );
+    assert!(
+        ms(motion.finished) <= 300.0,
+        "arc off and motion stopped within 300 ms of the kill: {first:#?}"
+    );
+    let after = snapshots.borrow_and_update().clone();
+    assert!(after.estop, "latched: {after:#?}");
+    assert_ne!(after.motion.state, MotionState::Running, "{after:#?}");
+
+    // The simulator comes back on the same links and port: the drivers
+    // reopen them by themselves; the new bridge boots with every relay off.
+    let port = scanner_url.rsplit(':').next().unwrap();
+    let sim = spawn_sim(&sim_config, &links, &format!("127.0.0.1:{port}"));
+    let back = wait_for(
+        "the devices reconnected",
+        Duration::from_secs(30),
+        connected,
+    )
+    .await;
+    // Nothing resumes: still latched, no program, the arc off, the axes
+    // standing still.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let still = snapshots.borrow_and_update().clone();
+    assert!(
+        still.estop,
+        "still latched until an operator resets: {still:#?}"
+    );
+    assert_eq!(still.program, None, "{still:#?}");
+    assert!(!still.torch.arc && !still.torch.pilot, "{still:#?}");
+    assert_eq!(still.motion.state, MotionState::Idle, "{still:#?}");
+    assert_eq!(still.motion.position, back.motion.position, "no axis moved");
+    // A deposition program is refused until then.
+    let refused = cell
+        .run_program("deposit-again", Some(1), program, ProgramKind::Deposit)
+        .await
+        .expect_err("refused while latched")
+        .to_string();
+    assert!(refused.contains("latched"), "{refused}");
+    cell.reset("test")
+        .await
+        .expect("an operator re-arms the cell");
+    drop(sim);
 }

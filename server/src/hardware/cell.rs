@@ -30,8 +30,8 @@ use tokio::time::Instant;
 
 use super::torch::{TorchTables, MAX_CODE};
 use super::{
-    ActionHandler, CellSnapshot, ClearanceUnit, DeviceAction, HardwareError, Motion, MotionState,
-    ProgramReport, RawView, ScanRequest, Scanner, Torch,
+    ActionHandler, CellDevices, CellSnapshot, ClearanceUnit, DeviceAction, DeviceLink,
+    HardwareError, Motion, MotionState, ProgramReport, RawView, ScanRequest, Scanner, Torch,
 };
 use crate::events::CellEvent;
 use mend_geometry::gcode::{GcodeConfig, GcodeError};
@@ -139,8 +139,9 @@ pub struct CellConfig {
     pub scan: ScanRequest,
     /// How programs are parsed (work offsets, start position).
     pub gcode: GcodeConfig,
-    /// `sim` or `hardware`, for the snapshot.
-    pub kind: String,
+    /// Where the devices are, to say in the snapshot what the daemon talks
+    /// to ([`DeviceAddresses::describe`]).
+    pub addresses: DeviceAddresses,
     /// The cutter in the spindle (`[toolpath.mill] tool`): the cell has no
     /// tool changer, so an M6 must ask for this one.
     pub spindle_tool: u32,
@@ -152,8 +153,6 @@ impl CellConfig {
         settings: &crate::Settings,
     ) -> Result<CellConfig, (&'static str, String, &'static str)> {
         check_settings(settings)?;
-        let sim = settings.torch.kind == super::torch::TorchKind::Sim
-            || settings.scanner.kind == super::scanner::ScannerKind::Sim;
         Ok(CellConfig {
             cell: settings.cell.clone(),
             tables: settings.torch.tables()?,
@@ -161,9 +160,137 @@ impl CellConfig {
             post_flow: Duration::from_secs_f64(settings.torch.post_flow_s),
             scan: settings.scanner.request(),
             gcode: GcodeConfig::default(),
-            kind: if sim { "sim" } else { "hardware" }.to_owned(),
+            addresses: DeviceAddresses::from_settings(settings),
             spindle_tool: settings.toolpath.mill.tool,
         })
+    }
+}
+
+/// Where config.toml puts each device: what [`CellDevices`] is made from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeviceAddresses {
+    /// `[motion] kind = "sim"`: the simulator inside the daemon.
+    pub motion_in_process: bool,
+    /// `kflop` or `grbl`.
+    pub motion_protocol: String,
+    /// `[motion] device`.
+    pub motion_device: String,
+    pub torch_in_process: bool,
+    /// `[torch] device`.
+    pub torch_device: String,
+    pub scanner_in_process: bool,
+    /// `[scanner] url`.
+    pub scanner_url: String,
+    /// `[scanner] sim_world`: the shim is `mendcell sim`'s.
+    pub scanner_sim_world: bool,
+}
+
+impl DeviceAddresses {
+    pub fn from_settings(settings: &crate::Settings) -> DeviceAddresses {
+        use super::motion::settings::{Controller, MotionKind};
+        let protocol = match settings.motion.kind {
+            MotionKind::Kflop => Controller::Kflop,
+            MotionKind::Grbl => Controller::Grbl,
+            MotionKind::Sim => settings.motion.sim_protocol,
+        };
+        DeviceAddresses {
+            motion_in_process: settings.motion.kind == MotionKind::Sim,
+            motion_protocol: match protocol {
+                Controller::Kflop => "kflop",
+                Controller::Grbl => "grbl",
+            }
+            .to_owned(),
+            motion_device: settings.motion.device.clone(),
+            torch_in_process: settings.torch.kind == super::torch::TorchKind::Sim,
+            torch_device: settings.torch.device.clone(),
+            scanner_in_process: settings.scanner.kind == super::scanner::ScannerKind::Sim,
+            scanner_url: settings.scanner.url.clone(),
+            scanner_sim_world: settings.scanner.sim_world,
+        }
+    }
+
+    /// What each device is, looking at the links as they are now: a serial
+    /// path that resolves into `/dev/pts/` is a pseudo-terminal, which no
+    /// USB controller or bridge is (the KFLOP's FTDI port is a ttyUSB, an
+    /// Arduino's a ttyACM), so a simulator answers there.
+    pub fn describe(&self) -> CellDevices {
+        let serial = |driver: &str, device: &str| -> DeviceLink {
+            if device.starts_with("tcp:") || device.starts_with("unix:") {
+                return DeviceLink {
+                    link: "socket".into(),
+                    simulated: false,
+                    detail: format!("{driver} driver on {device} (KMotionServer socket)"),
+                };
+            }
+            let resolved = std::fs::canonicalize(device).ok();
+            match resolved.as_deref() {
+                Some(target) if target.starts_with("/dev/pts") => DeviceLink {
+                    link: "pty".into(),
+                    simulated: true,
+                    detail: format!(
+                        "{driver} driver on {device} -> {} (a pseudo-terminal: a simulator such as `mendcell sim` answers)",
+                        target.display()
+                    ),
+                },
+                Some(target) if target != std::path::Path::new(device) => DeviceLink {
+                    link: "serial".into(),
+                    simulated: false,
+                    detail: format!("{driver} driver on {device} -> {}", target.display()),
+                },
+                Some(_) => DeviceLink {
+                    link: "serial".into(),
+                    simulated: false,
+                    detail: format!("{driver} driver on {device}"),
+                },
+                None => DeviceLink {
+                    link: "serial".into(),
+                    simulated: false,
+                    detail: format!("{driver} driver on {device} (not there now)"),
+                },
+            }
+        };
+        let in_process = |detail: String| DeviceLink {
+            link: "sim".into(),
+            simulated: true,
+            detail,
+        };
+        let motion = if self.motion_in_process {
+            in_process(format!(
+                "{} driver on a pty to the {} simulator inside the daemon",
+                self.motion_protocol, self.motion_protocol
+            ))
+        } else {
+            serial(&self.motion_protocol, &self.motion_device)
+        };
+        let torch = if self.torch_in_process {
+            in_process(
+                "PTA bridge driver on an in-memory link to the bridge simulator inside the daemon"
+                    .into(),
+            )
+        } else {
+            serial("PTA bridge", &self.torch_device)
+        };
+        let scanner = if self.scanner_in_process {
+            in_process("shim client to the simulated shim inside the daemon".into())
+        } else {
+            DeviceLink {
+                link: "http".into(),
+                simulated: self.scanner_sim_world,
+                detail: if self.scanner_sim_world {
+                    format!(
+                        "shim client at {} (`mendcell sim`'s simulated shim: scanner.sim_world = true)",
+                        self.scanner_url
+                    )
+                } else {
+                    format!("shim client at {}", self.scanner_url)
+                },
+            }
+        };
+        CellDevices {
+            motion,
+            torch,
+            scanner,
+        }
     }
 }
 
@@ -238,6 +365,31 @@ pub enum CellError {
     Hardware(#[from] HardwareError),
 }
 
+/// One step of the cell's safe-state sequence as it was carried out: the
+/// record a test (or an investigation) reads to check the order, arc off
+/// strictly before motion stop, even when neither device could answer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SafetyStep {
+    /// `arc off`, `motion stop` or `torch off`.
+    pub what: &'static str,
+    /// Wall clock, when the cell started and finished the step.
+    pub started: std::time::Instant,
+    pub finished: std::time::Instant,
+    /// Why the device did not confirm it, if it did not.
+    pub unconfirmed: Option<String>,
+}
+
+/// One run of the safe-state sequence.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SafeStateRecord {
+    /// Why it ran (`e-stop by …`, the fault).
+    pub why: String,
+    pub steps: Vec<SafetyStep>,
+}
+
+/// How many safe-state runs [`Cell::safe_state_log`] keeps.
+const SAFE_STATE_LOG: usize = 16;
+
 #[derive(Debug, Clone)]
 struct Running {
     name: String,
@@ -257,6 +409,8 @@ struct State {
     /// Why the e-stop latched last (an operator, a device fault): a program
     /// the safe state stopped fails with this, not a bare "aborted".
     latched_by: Option<String>,
+    /// The last safe-state runs, oldest first.
+    safe_state_log: std::collections::VecDeque<SafeStateRecord>,
 }
 
 struct Inner {
@@ -267,6 +421,9 @@ struct Inner {
     events: broadcast::Sender<CellEvent>,
     state: Mutex<State>,
     snapshot: watch::Sender<CellSnapshot>,
+    /// What the daemon talks to; looked at again when a link comes up
+    /// (a pty appears only once its simulator runs).
+    devices: Mutex<CellDevices>,
     views: mpsc::UnboundedSender<CapturedView>,
     /// One safe-state sequence at a time.
     safety: tokio::sync::Mutex<()>,
@@ -321,8 +478,10 @@ impl Cell {
         events: broadcast::Sender<CellEvent>,
     ) -> (Cell, mpsc::UnboundedReceiver<CapturedView>) {
         let (views, views_rx) = mpsc::unbounded_channel();
+        let devices = config.addresses.describe();
         let (snapshot, _) = watch::channel(CellSnapshot {
-            kind: config.kind.clone(),
+            kind: devices.kind().to_owned(),
+            devices: Box::new(devices.clone()),
             estop: true,
             ..CellSnapshot::default()
         });
@@ -342,8 +501,10 @@ impl Cell {
                 arc_off_at: None,
                 arc_held: false,
                 latched_by: None,
+                safe_state_log: std::collections::VecDeque::new(),
             }),
             snapshot,
+            devices: Mutex::new(devices),
             views,
             safety: tokio::sync::Mutex::new(()),
         });
@@ -385,6 +546,12 @@ impl Cell {
 
     pub fn scanner(&self) -> &Arc<dyn Scanner> {
         &self.inner.scanner
+    }
+
+    /// The last safe-state runs (e-stops, faults), oldest first, each with
+    /// its steps in the order the cell ran them.
+    pub fn safe_state_log(&self) -> Vec<SafeStateRecord> {
+        self.inner.lock().safe_state_log.iter().cloned().collect()
     }
 
     /// E-stop: arc off first, then motion stopped, the rest of the torch
@@ -601,10 +768,22 @@ impl Inner {
         self.state.lock().unwrap_or_else(|e| e.into_inner())
     }
 
+    /// Looks at the device links again (after a link came up).
+    fn refresh_devices(&self) {
+        let devices = self.config.addresses.describe();
+        *self.devices.lock().unwrap_or_else(|e| e.into_inner()) = devices;
+    }
+
     fn publish(&self) {
+        let devices = self
+            .devices
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone();
         let s = self.lock();
         let snapshot = CellSnapshot {
-            kind: self.config.kind.clone(),
+            kind: devices.kind().to_owned(),
+            devices: Box::new(devices),
             motion: self.motion.status().borrow().clone(),
             torch: self.torch.status().borrow().clone(),
             scanner: self.scanner.status().borrow().clone(),
@@ -631,26 +810,54 @@ impl Inner {
             s.arc_held = false;
             s.latched_by = Some(why.to_owned());
         }
-        let mut unconfirmed = Vec::new();
+        let mut steps: Vec<SafetyStep> = Vec::with_capacity(3);
+        let mut record = |what: &'static str, started, result: Result<(), HardwareError>| {
+            steps.push(SafetyStep {
+                what,
+                started,
+                finished: std::time::Instant::now(),
+                unconfirmed: result.err().map(|e| e.to_string()),
+            });
+        };
         // 1. The arc: it is what burns (issue #7: arc off before motion stop).
-        if let Err(e) = self.torch.arc(false).await {
-            unconfirmed.push(format!(
-                "arc off not confirmed ({e}); the bridge watchdog drops it within 300 ms"
-            ));
-        }
+        let started = std::time::Instant::now();
+        let arc = self.torch.arc(false).await;
+        record("arc off", started, arc);
         {
             let mut s = self.lock();
             s.arc_off_at = Some(Instant::now());
         }
         // 2. Motion.
-        if let Err(e) = self.motion.abort().await {
-            unconfirmed.push(format!("motion abort not confirmed ({e})"));
-        }
+        let started = std::time::Instant::now();
+        let motion = self.motion.abort().await;
+        record("motion stop", started, motion);
         // 3. Pilot, gas, set-points.
-        if let Err(e) = self.torch.all_off().await {
-            unconfirmed.push(format!("torch off not confirmed ({e})"));
+        let started = std::time::Instant::now();
+        let rest = self.torch.all_off().await;
+        record("torch off", started, rest);
+        let unconfirmed = steps
+            .iter()
+            .filter_map(|step| {
+                step.unconfirmed.as_ref().map(|e| match step.what {
+                    "arc off" => format!(
+                        "arc off not confirmed ({e}); the bridge watchdog drops it within 300 ms"
+                    ),
+                    "motion stop" => format!("motion abort not confirmed ({e})"),
+                    _ => format!("torch off not confirmed ({e})"),
+                })
+            })
+            .collect();
+        {
+            let mut s = self.lock();
+            s.gas_on_since = None;
+            if s.safe_state_log.len() == SAFE_STATE_LOG {
+                s.safe_state_log.pop_front();
+            }
+            s.safe_state_log.push_back(SafeStateRecord {
+                why: why.to_owned(),
+                steps,
+            });
         }
-        self.lock().gas_on_since = None;
         tracing::warn!("cell safe state: {why}");
         self.publish();
         unconfirmed
@@ -930,6 +1137,9 @@ async fn supervise(inner: Arc<Inner>) {
                     return;
                 }
                 let now = motion.borrow_and_update().clone();
+                if !last_motion.connected && now.connected {
+                    inner.refresh_devices();
+                }
                 if last_motion.connected && !now.connected {
                     inner.fault("motion", "lost the link to the motion controller").await;
                 } else if last_motion.state != MotionState::Alarm && now.state == MotionState::Alarm {
@@ -944,6 +1154,9 @@ async fn supervise(inner: Arc<Inner>) {
                     return;
                 }
                 let now = torch.borrow_and_update().clone();
+                if !last_torch.connected && now.connected {
+                    inner.refresh_devices();
+                }
                 if last_torch.connected && !now.connected {
                     let why = now.fault.clone().unwrap_or_else(|| "lost the link to the bridge".into());
                     inner.fault("torch", &why).await;

@@ -111,12 +111,56 @@ pub enum ClearanceUnit {
     Down,
 }
 
+/// How the daemon reaches one device, as far as it can tell.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct DeviceLink {
+    /// `sim` (a simulator inside the daemon), `pty` (a pseudo-terminal: a
+    /// simulator in another process, e.g. `mendcell sim`), `serial`,
+    /// `socket` (KMotionServer) or `http`.
+    pub link: String,
+    /// Whether what answers is a simulator: `sim` and `pty` links, and a
+    /// shim with `[scanner] sim_world = true` (only `mendcell sim`'s has it).
+    pub simulated: bool,
+    /// Driver and address in words, e.g. `kflop driver on /dev/kflop`.
+    pub detail: String,
+}
+
+/// What the daemon talks to, per device.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct CellDevices {
+    pub motion: DeviceLink,
+    pub torch: DeviceLink,
+    pub scanner: DeviceLink,
+}
+
+impl CellDevices {
+    /// `sim` when every device is simulated inside the daemon,
+    /// `sim-process` when every device is simulated and some in another
+    /// process (`mendcell sim`), `hardware` when none is simulated, `mixed`
+    /// otherwise.
+    pub fn kind(&self) -> &'static str {
+        let all = [&self.motion, &self.torch, &self.scanner];
+        if all.iter().all(|d| d.link == "sim") {
+            "sim"
+        } else if all.iter().all(|d| d.simulated) {
+            "sim-process"
+        } else if all.iter().all(|d| !d.simulated) {
+            "hardware"
+        } else {
+            "mixed"
+        }
+    }
+}
+
 /// Everything the cell's devices report, as one snapshot. The daemon keeps
 /// the latest in a `watch` channel and publishes it at `cell.status_hz`.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct CellSnapshot {
-    /// `sim` or `hardware`.
+    /// `sim`, `sim-process`, `hardware` or `mixed` ([`CellDevices::kind`]).
     pub kind: String,
+    /// What the daemon talks to, per device (boxed: the snapshot travels
+    /// in every status event).
+    pub devices: Box<CellDevices>,
     pub motion: MotionStatus,
     pub torch: TorchStatus,
     pub scanner: ScannerStatus,
