@@ -50,6 +50,11 @@ pub struct SimSettings {
     /// Fault: actual / commanded travel per axis (a wrong steps-per-mm),
     /// about the table centre. Default [1, 1, 1].
     pub axis_scale: [f64; 3],
+    /// Fault: the table's real yaw (A) axis leans this many degrees about
+    /// the pitch axis away from the calibrated one (thesis §3.2.2: the
+    /// yaw axis is measured, not assumed vertical), so views taken at
+    /// different yaws no longer merge onto one another. Default 0.
+    pub yaw_axis_tilt_deg: f64,
 }
 
 impl Default for SimSettings {
@@ -59,6 +64,7 @@ impl Default for SimSettings {
             damage_size_mm: 4.0,
             tool_offset_mm: [0.0; 3],
             axis_scale: [1.0; 3],
+            yaw_axis_tilt_deg: 0.0,
         }
     }
 }
@@ -98,7 +104,26 @@ impl SimSettings {
         {
             return Err("sim.tool_offset_mm entries must be within -10..10 mm".into());
         }
+        if !(self.yaw_axis_tilt_deg.is_finite() && self.yaw_axis_tilt_deg.abs() <= 5.0) {
+            return Err("sim.yaw_axis_tilt_deg must be within -5..5 degrees".into());
+        }
         Ok(())
+    }
+
+    /// The table the simulator really has: `calibrated` with the yaw axis
+    /// leaning by `yaw_axis_tilt_deg` about the pitch axis.
+    pub fn real_table(
+        &self,
+        calibrated: &mend_geometry::kinematics::TableKinematics,
+    ) -> mend_geometry::kinematics::TableKinematics {
+        let lean = nalgebra::Rotation3::from_axis_angle(
+            &nalgebra::Unit::new_normalize(calibrated.pitch_axis_direction),
+            self.yaw_axis_tilt_deg.to_radians(),
+        );
+        mend_geometry::kinematics::TableKinematics {
+            yaw_axis_direction: lean * calibrated.yaw_axis_direction,
+            ..*calibrated
+        }
     }
 }
 
@@ -300,7 +325,13 @@ impl CellRuntime {
 }
 
 impl LocalWorld {
+    /// The world the simulated shim renders through `part`; its table gets
+    /// the configured axis fault (the daemon keeps merging with the
+    /// calibrated one).
     pub fn new(part: SimPart, settings: SimSettings) -> LocalWorld {
+        let mut scene = ScanScene::clone(&part.scene());
+        scene.table = settings.real_table(&scene.table);
+        part.set_scene(scene);
         LocalWorld { part, settings }
     }
 
