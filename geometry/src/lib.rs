@@ -8,6 +8,7 @@
 //! Units: millimetres and degrees at every boundary, radians only inside maths.
 //! Frames: see `DESIGN.md`; transforms are named `target_from_source`.
 
+pub mod calibration;
 pub mod cloud;
 pub mod damage;
 pub mod gcode;

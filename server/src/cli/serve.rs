@@ -59,9 +59,29 @@ pub async fn start_daemon(settings: Settings) -> anyhow::Result<Application> {
             .context("cannot start the cell's devices; check [motion], [torch], [scanner] in config.toml")?,
     );
     let executor = Arc::new(CellExecutor::new(Arc::new(settings.clone()), cell.clone()));
-    Application::build_with_cell(settings, executor, events, Some(cell))
+    let app = Application::build_with_cell(settings, executor, events, Some(cell.clone()))
         .await
-        .context("cannot start the daemon")
+        .context("cannot start the daemon")?;
+    // The newest stored calibration merges every scan from now on.
+    match app.runner().store().latest_calibration().await {
+        Ok(Some(record)) if !cell.simulated_calibration() => {
+            let calibration = crate::hardware::calibration::from_record(&record)
+                .map_err(anyhow::Error::msg)
+                .context("the newest stored calibration is unreadable; POST a new one to /api/v1/cell/calibration")?;
+            cell.use_calibration(calibration)
+                .map_err(anyhow::Error::msg)?;
+        }
+        Ok(_) => {
+            if !cell.simulated_calibration() {
+                tracing::warn!(
+                    "scanner: no stored calibration; merging with [table] and the default scanner pose \
+                     (calibration version \"uncalibrated\") until one is POSTed to /api/v1/cell/calibration"
+                );
+            }
+        }
+        Err(e) => return Err(anyhow::Error::new(e).context("cannot read the stored calibration")),
+    }
+    Ok(app)
 }
 
 /// Runs the daemon until Ctrl-C or SIGTERM.

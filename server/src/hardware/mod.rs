@@ -16,6 +16,7 @@
 //! - `scanner/`: the scanner shim client and the simulated shim.
 //! - `cell`: owns one of each, enforces the interlocks, publishes [`CellSnapshot`].
 
+pub mod calibration;
 pub mod cell;
 pub mod motion;
 pub mod scanner;

@@ -163,7 +163,9 @@ enum World {
 pub struct CellRuntime {
     cell: Arc<Cell>,
     views: Mutex<mpsc::UnboundedReceiver<CapturedView>>,
-    calibration: Calibration,
+    /// What views are merged with: the simulator's own, or the newest
+    /// stored one (`use_calibration`), or `uncalibrated`.
+    calibration: std::sync::RwLock<Calibration>,
     world: Option<World>,
     /// Kept alive as long as the cell: the simulators and their tasks.
     _keep: Vec<Box<dyn std::any::Any + Send + Sync>>,
@@ -284,12 +286,10 @@ impl CellRuntime {
                 version: "sim-default".into(),
             }
         } else {
-            // No stored scanner calibration yet (the §3.2.2 routines are
-            // not wired to the store): the table from [table], the scanner
+            // Until the daemon hands over the newest stored calibration
+            // (`use_calibration`, at start and after POST
+            // /api/v1/cell/calibration): the table from [table], the scanner
             // where the default cell has it. Recorded as such with every scan.
-            tracing::warn!(
-                "scanner: no stored calibration; merging with [table] and the default scanner pose (calibration version \"uncalibrated\")"
-            );
             Calibration {
                 machine_from_scanner: scene.machine_from_scanner,
                 table: settings.table.kinematics(),
@@ -300,7 +300,7 @@ impl CellRuntime {
         Ok(CellRuntime {
             cell: Arc::new(cell),
             views: Mutex::new(views),
-            calibration,
+            calibration: std::sync::RwLock::new(calibration),
             world,
             _keep: keep,
         })
@@ -312,6 +312,26 @@ impl CellRuntime {
 
     pub fn snapshot(&self) -> tokio::sync::watch::Receiver<CellSnapshot> {
         self.cell.snapshot()
+    }
+
+    /// Merges every later scan with `calibration` (a stored one). Refused
+    /// for a simulated world: the simulator renders with its own
+    /// calibration, and merging with another would only blur its views.
+    pub fn use_calibration(&self, calibration: Calibration) -> Result<(), String> {
+        if self.world.is_some() {
+            return Err(format!(
+                "this cell's scanner is a simulator, whose views merge with its own calibration                  (sim-default); calibration {} is stored but not used here",
+                calibration.version
+            ));
+        }
+        tracing::info!("scanner: merging with calibration {}", calibration.version);
+        *self.calibration.write().unwrap_or_else(|e| e.into_inner()) = calibration;
+        Ok(())
+    }
+
+    /// Whether the views merge with the simulator's own calibration.
+    pub fn simulated_calibration(&self) -> bool {
+        self.world.is_some()
     }
 
     /// Waits until a simulator in another process has taken every part
@@ -599,7 +619,10 @@ impl CellOps for CellRuntime {
     }
 
     fn calibration(&self) -> Calibration {
-        self.calibration.clone()
+        self.calibration
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
     }
 
     fn sim_hint(&self, hint: SimHint) {

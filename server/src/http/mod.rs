@@ -5,6 +5,7 @@
 
 mod admin;
 mod auth;
+mod calibration;
 mod display;
 mod error;
 mod events;
@@ -71,6 +72,16 @@ fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
         ("GET", "/api/v1/cell/status", get(jobs::cell_status)),
         ("POST", "/api/v1/cell/estop", post(jobs::estop)),
         ("POST", "/api/v1/cell/reset", post(jobs::cell_reset)),
+        (
+            "GET",
+            "/api/v1/cell/calibration",
+            get(calibration::get_calibration),
+        ),
+        (
+            "POST",
+            "/api/v1/cell/calibration",
+            post(calibration::post_calibration),
+        ),
         ("GET", "/api/v1/events", get(events::events)),
         ("GET", "/api/v1/admin/tokens", get(admin::list_tokens)),
         ("POST", "/api/v1/admin/tokens", post(admin::create_token)),

@@ -3,7 +3,10 @@
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use super::{admin, auth, display, events, fleet, jobs, metrics, mtconnect, report, web, webhooks};
+use super::{
+    admin, auth, calibration, display, events, fleet, jobs, metrics, mtconnect, report, web,
+    webhooks,
+};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -20,6 +23,8 @@ use super::{admin, auth, display, events, fleet, jobs, metrics, mtconnect, repor
         jobs::cell_status,
         jobs::estop,
         jobs::cell_reset,
+        calibration::get_calibration,
+        calibration::post_calibration,
         events::events,
         admin::list_tokens,
         admin::create_token,

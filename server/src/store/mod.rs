@@ -19,6 +19,7 @@ use tokio::sync::Mutex;
 
 use crate::jobs::state::{ArtifactRef, State};
 
+pub mod calibration;
 pub mod plant;
 
 /// Why the store failed. The message says what to check.
@@ -182,6 +183,11 @@ const SQLITE_MIGRATIONS: Embedded = Embedded(&[
         "plant",
         include_str!("../../../migrations/sqlite/0002_plant.sql"),
     ),
+    (
+        3,
+        "calibration",
+        include_str!("../../../migrations/sqlite/0003_calibration.sql"),
+    ),
 ]);
 const POSTGRES_MIGRATIONS: Embedded = Embedded(&[
     (
@@ -193,6 +199,11 @@ const POSTGRES_MIGRATIONS: Embedded = Embedded(&[
         2,
         "plant",
         include_str!("../../../migrations/postgres/0002_plant.sql"),
+    ),
+    (
+        3,
+        "calibration",
+        include_str!("../../../migrations/postgres/0003_calibration.sql"),
     ),
 ]);
 
