@@ -346,7 +346,8 @@ pub async fn download_artifact(
 pub struct CellStatus {
     /// Jobs with a step running.
     pub running_jobs: Vec<i64>,
-    /// `sim`, `hardware`, or `none` when the daemon runs without a cell.
+    /// The snapshot's `kind` (`sim`, `sim-process`, `hardware`, `mixed`),
+    /// or `none` when the daemon runs without a cell.
     pub hardware: String,
     /// The devices' latest status (all defaults when there is no cell).
     pub snapshot: crate::hardware::CellSnapshot,
