@@ -50,6 +50,11 @@ pub struct SimSettings {
     /// Fault: actual / commanded travel per axis (a wrong steps-per-mm),
     /// about the table centre. Default [1, 1, 1].
     pub axis_scale: [f64; 3],
+    /// Fault: the table's real yaw (A) axis leans this many degrees about
+    /// the pitch axis away from the calibrated one (thesis §3.2.2: the
+    /// yaw axis is measured, not assumed vertical), so views taken at
+    /// different yaws no longer merge onto one another. Default 0.
+    pub yaw_axis_tilt_deg: f64,
 }
 
 impl Default for SimSettings {
@@ -59,6 +64,7 @@ impl Default for SimSettings {
             damage_size_mm: 4.0,
             tool_offset_mm: [0.0; 3],
             axis_scale: [1.0; 3],
+            yaw_axis_tilt_deg: 0.0,
         }
     }
 }
@@ -98,7 +104,26 @@ impl SimSettings {
         {
             return Err("sim.tool_offset_mm entries must be within -10..10 mm".into());
         }
+        if !(self.yaw_axis_tilt_deg.is_finite() && self.yaw_axis_tilt_deg.abs() <= 5.0) {
+            return Err("sim.yaw_axis_tilt_deg must be within -5..5 degrees".into());
+        }
         Ok(())
+    }
+
+    /// The table the simulator really has: `calibrated` with the yaw axis
+    /// leaning by `yaw_axis_tilt_deg` about the pitch axis.
+    pub fn real_table(
+        &self,
+        calibrated: &mend_geometry::kinematics::TableKinematics,
+    ) -> mend_geometry::kinematics::TableKinematics {
+        let lean = nalgebra::Rotation3::from_axis_angle(
+            &nalgebra::Unit::new_normalize(calibrated.pitch_axis_direction),
+            self.yaw_axis_tilt_deg.to_radians(),
+        );
+        mend_geometry::kinematics::TableKinematics {
+            yaw_axis_direction: lean * calibrated.yaw_axis_direction,
+            ..*calibrated
+        }
     }
 }
 
@@ -138,7 +163,9 @@ enum World {
 pub struct CellRuntime {
     cell: Arc<Cell>,
     views: Mutex<mpsc::UnboundedReceiver<CapturedView>>,
-    calibration: Calibration,
+    /// What views are merged with: the simulator's own, or the newest
+    /// stored one (`use_calibration`), or `uncalibrated`.
+    calibration: std::sync::RwLock<Calibration>,
     world: Option<World>,
     /// Kept alive as long as the cell: the simulators and their tasks.
     _keep: Vec<Box<dyn std::any::Any + Send + Sync>>,
@@ -259,12 +286,10 @@ impl CellRuntime {
                 version: "sim-default".into(),
             }
         } else {
-            // No stored scanner calibration yet (the §3.2.2 routines are
-            // not wired to the store): the table from [table], the scanner
+            // Until the daemon hands over the newest stored calibration
+            // (`use_calibration`, at start and after POST
+            // /api/v1/cell/calibration): the table from [table], the scanner
             // where the default cell has it. Recorded as such with every scan.
-            tracing::warn!(
-                "scanner: no stored calibration; merging with [table] and the default scanner pose (calibration version \"uncalibrated\")"
-            );
             Calibration {
                 machine_from_scanner: scene.machine_from_scanner,
                 table: settings.table.kinematics(),
@@ -275,7 +300,7 @@ impl CellRuntime {
         Ok(CellRuntime {
             cell: Arc::new(cell),
             views: Mutex::new(views),
-            calibration,
+            calibration: std::sync::RwLock::new(calibration),
             world,
             _keep: keep,
         })
@@ -289,6 +314,26 @@ impl CellRuntime {
         self.cell.snapshot()
     }
 
+    /// Merges every later scan with `calibration` (a stored one). Refused
+    /// for a simulated world: the simulator renders with its own
+    /// calibration, and merging with another would only blur its views.
+    pub fn use_calibration(&self, calibration: Calibration) -> Result<(), String> {
+        if self.world.is_some() {
+            return Err(format!(
+                "this cell's scanner is a simulator, whose views merge with its own calibration                  (sim-default); calibration {} is stored but not used here",
+                calibration.version
+            ));
+        }
+        tracing::info!("scanner: merging with calibration {}", calibration.version);
+        *self.calibration.write().unwrap_or_else(|e| e.into_inner()) = calibration;
+        Ok(())
+    }
+
+    /// Whether the views merge with the simulator's own calibration.
+    pub fn simulated_calibration(&self) -> bool {
+        self.world.is_some()
+    }
+
     /// Waits until a simulator in another process has taken every part
     /// update reported before now; the error of one it refused.
     async fn world_synced(&self) -> Result<(), HardwareError> {
@@ -300,7 +345,13 @@ impl CellRuntime {
 }
 
 impl LocalWorld {
+    /// The world the simulated shim renders through `part`; its table gets
+    /// the configured axis fault (the daemon keeps merging with the
+    /// calibrated one).
     pub fn new(part: SimPart, settings: SimSettings) -> LocalWorld {
+        let mut scene = ScanScene::clone(&part.scene());
+        scene.table = settings.real_table(&scene.table);
+        part.set_scene(scene);
         LocalWorld { part, settings }
     }
 
@@ -568,7 +619,10 @@ impl CellOps for CellRuntime {
     }
 
     fn calibration(&self) -> Calibration {
-        self.calibration.clone()
+        self.calibration
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
     }
 
     fn sim_hint(&self, hint: SimHint) {
