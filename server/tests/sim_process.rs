@@ -9,13 +9,15 @@
 //! within 300 ms (issue #7, "Faults"), fail the job with the reason, and
 //! reconnect when the simulator comes back on the same paths and port.
 
+mod common;
+
+use common::cell::CellClient;
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use mend_geometry::io::{self, StlFormat};
 use mendcell::auth::{new_secret, Role};
 use mendcell::Settings;
 use serde_json::Value;
@@ -121,79 +123,12 @@ fn daemon_settings(snippet: &str, data_dir: &Path) -> Settings {
         .expect("the snippet and the test keys make a valid config")
 }
 
-struct Client {
-    base: String,
-    token: String,
-    http: reqwest::Client,
-}
-
-impl Client {
-    async fn get(&self, path: &str) -> Value {
-        self.http
-            .get(format!("{}{path}", self.base))
-            .bearer_auth(&self.token)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap()
-    }
-    async fn post(&self, path: &str) -> (u16, Value) {
-        let r = self
-            .http
-            .post(format!("{}{path}", self.base))
-            .bearer_auth(&self.token)
-            .send()
-            .await
-            .unwrap();
-        (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
-    }
-    async fn wait_status(&self, what: &str, limit: Duration, ok: impl Fn(&Value) -> bool) -> Value {
-        let deadline = Instant::now() + limit;
-        loop {
-            let status = self.get("/api/v1/cell/status").await;
-            if ok(&status["snapshot"]) {
-                return status;
-            }
-            assert!(
-                Instant::now() < deadline,
-                "{what} not seen within {limit:?}: {status:#}"
-            );
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
-    }
-    async fn start_job(&self) -> i64 {
-        let mut stl = Vec::new();
-        io::write_stl(
-            &mut stl,
-            &mend_geometry::synth::PartKind::Die.nominal(),
-            StlFormat::Binary,
-            "die",
-        )
-        .unwrap();
-        let form = reqwest::multipart::Form::new()
-            .part(
-                "nominal",
-                reqwest::multipart::Part::bytes(stl).file_name("die.stl"),
-            )
-            .text("parameters", "{}");
-        let created: Value = self
-            .http
-            .post(format!("{}/api/v1/jobs", self.base))
-            .bearer_auth(&self.token)
-            .multipart(form)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        let id = created["job"]["id"].as_i64().expect("a job id");
-        let (code, body) = self.post(&format!("/api/v1/jobs/{id}/start")).await;
-        assert_eq!(code, 200, "{body}");
-        id
-    }
+/// Uploads the generated die and starts a job on it; its id.
+async fn start_job(c: &CellClient) -> i64 {
+    let id = c.create_die_job().await;
+    let (code, body) = c.post(&format!("/api/v1/jobs/{id}/start")).await;
+    assert_eq!(code, 200, "{body}");
+    id
 }
 
 fn all_connected(s: &Value) -> bool {
@@ -230,7 +165,8 @@ async fn the_daemon_runs_on_mendcell_sim_and_a_killed_simulator_latches_the_cell
         .add_token("test", Role::Operator.as_str(), &hash)
         .await
         .unwrap();
-    let c = Client {
+    let c = CellClient {
+        host: format!("127.0.0.1:{}", app.port()),
         base: format!("http://127.0.0.1:{}", app.port()),
         token,
         http: reqwest::Client::new(),
@@ -265,7 +201,7 @@ async fn the_daemon_runs_on_mendcell_sim_and_a_killed_simulator_latches_the_cell
     assert_eq!(body["snapshot"]["estop"], false);
 
     // Job 1: pull every cable at once while a scan program runs.
-    let first = c.start_job().await;
+    let first = start_job(&c).await;
     c.wait_status("a scan program running", Duration::from_secs(120), |s| {
         s["program"].as_str().is_some()
     })
@@ -345,7 +281,7 @@ async fn the_daemon_runs_on_mendcell_sim_and_a_killed_simulator_latches_the_cell
     // Job 2 scans the worn copy the simulator clamped from the job's own
     // nominal (PUT /sim/part) at the angles its KFLOP simulator reached,
     // and the daemon finds the one cavity in it.
-    let second = c.start_job().await;
+    let second = start_job(&c).await;
     let deadline = Instant::now() + Duration::from_secs(600);
     let job = loop {
         let job = c.get(&format!("/api/v1/jobs/{second}")).await;
