@@ -51,7 +51,31 @@ impl Topology {
     }
 }
 
+/// The 12 triangles of the closed box [0, size.x] × [0, size.y] ×
+/// [0, size.z] (mm), wound counter-clockwise seen from outside.
+pub fn box_soup(size: Vector3) -> Vec<[Point3; 3]> {
+    let p = |x: f64, y: f64, z: f64| Point3::new(x * size.x, y * size.y, z * size.z);
+    let quads = [
+        // -z, +z, -y, +y, -x, +x faces
+        [p(0., 0., 0.), p(0., 1., 0.), p(1., 1., 0.), p(1., 0., 0.)],
+        [p(0., 0., 1.), p(1., 0., 1.), p(1., 1., 1.), p(0., 1., 1.)],
+        [p(0., 0., 0.), p(1., 0., 0.), p(1., 0., 1.), p(0., 0., 1.)],
+        [p(0., 1., 0.), p(0., 1., 1.), p(1., 1., 1.), p(1., 1., 0.)],
+        [p(0., 0., 0.), p(0., 0., 1.), p(0., 1., 1.), p(0., 1., 0.)],
+        [p(1., 0., 0.), p(1., 1., 0.), p(1., 1., 1.), p(1., 0., 1.)],
+    ];
+    quads
+        .iter()
+        .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
+        .collect()
+}
+
 impl TriMesh {
+    /// The closed box of [`box_soup`] as a mesh (8 vertices, 12 faces).
+    pub fn cuboid(size: Vector3) -> TriMesh {
+        TriMesh::weld(&box_soup(size), 0.0).0
+    }
+
     /// Welds a triangle soup: corners closer than `tolerance_mm` become one
     /// vertex (the first one seen keeps its exact coordinates, so welding is
     /// idempotent and a written mesh re-reads to the same vertices).
@@ -288,22 +312,9 @@ impl Welder {
 mod tests {
     use super::*;
 
-    /// A unit cube, 12 outward-facing triangles, as a soup.
+    /// A cube, 12 outward-facing triangles, as a soup.
     pub(crate) fn cube_soup(size: f64) -> Vec<[Point3; 3]> {
-        let p = |x: f64, y: f64, z: f64| Point3::new(x * size, y * size, z * size);
-        let quads = [
-            // -z, +z, -y, +y, -x, +x faces, counter-clockwise from outside
-            [p(0., 0., 0.), p(0., 1., 0.), p(1., 1., 0.), p(1., 0., 0.)],
-            [p(0., 0., 1.), p(1., 0., 1.), p(1., 1., 1.), p(0., 1., 1.)],
-            [p(0., 0., 0.), p(1., 0., 0.), p(1., 0., 1.), p(0., 0., 1.)],
-            [p(0., 1., 0.), p(0., 1., 1.), p(1., 1., 1.), p(1., 1., 0.)],
-            [p(0., 0., 0.), p(0., 0., 1.), p(0., 1., 1.), p(0., 1., 0.)],
-            [p(1., 0., 0.), p(1., 1., 0.), p(1., 1., 1.), p(1., 0., 1.)],
-        ];
-        quads
-            .iter()
-            .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
-            .collect()
+        box_soup(Vector3::new(size, size, size))
     }
 
     #[test]

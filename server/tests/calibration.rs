@@ -15,39 +15,10 @@ use mend_geometry::math::{Isometry3, Point3, Vector3};
 use mendcell::auth::{new_secret, Role};
 use mendcell::hardware::scanner::sim::{SimShim, SimShimState};
 use mendcell::Settings;
+
+mod common;
+use common::cell::CellClient;
 use serde_json::{json, Value};
-
-struct Client {
-    base: String,
-    token: String,
-    http: reqwest::Client,
-}
-
-impl Client {
-    async fn get(&self, path: &str) -> Value {
-        self.http
-            .get(format!("{}{path}", self.base))
-            .bearer_auth(&self.token)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap()
-    }
-
-    async fn post(&self, path: &str, body: &Value) -> (u16, Value) {
-        let r = self
-            .http
-            .post(format!("{}{path}", self.base))
-            .bearer_auth(&self.token)
-            .json(body)
-            .send()
-            .await
-            .unwrap();
-        (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
-    }
-}
 
 fn settings(shim_url: &str, data_dir: &Path) -> Settings {
     Settings::from_toml(
@@ -66,7 +37,7 @@ fn settings(shim_url: &str, data_dir: &Path) -> Settings {
 async fn start(
     settings: Settings,
 ) -> (
-    Client,
+    CellClient,
     tokio::sync::oneshot::Sender<()>,
     tokio::task::JoinHandle<()>,
 ) {
@@ -81,7 +52,8 @@ async fn start(
         )
         .await
         .unwrap();
-    let client = Client {
+    let client = CellClient {
+        host: format!("127.0.0.1:{}", app.port()),
         base: format!("http://127.0.0.1:{}", app.port()),
         token,
         http: reqwest::Client::new(),
@@ -161,7 +133,7 @@ async fn a_stored_calibration_merges_the_real_shims_scans_and_survives_a_restart
     let mut swapped = measurements(&truth_scanner, &truth_table);
     let corners = swapped["plate_in_machine"].as_array_mut().unwrap();
     corners.swap(1, 2);
-    let (code, body) = c.post("/api/v1/cell/calibration", &swapped).await;
+    let (code, body) = c.post_json("/api/v1/cell/calibration", &swapped).await;
     assert_eq!(code, 422, "two corners swapped: {body:#}");
     assert!(
         body.to_string().contains("plate"),
@@ -169,7 +141,7 @@ async fn a_stored_calibration_merges_the_real_shims_scans_and_survives_a_restart
     );
 
     let (code, body) = c
-        .post(
+        .post_json(
             "/api/v1/cell/calibration",
             &measurements(&truth_scanner, &truth_table),
         )
@@ -186,36 +158,11 @@ async fn a_stored_calibration_merges_the_real_shims_scans_and_survives_a_restart
     assert!((fitted.inverse() * truth_scanner).translation.vector.norm() < 0.01);
 
     // A job's scan records the calibration it was merged with.
-    let (code, body) = c.post("/api/v1/cell/reset", &json!({})).await;
+    let (code, body) = c.post_json("/api/v1/cell/reset", &json!({})).await;
     assert_eq!(code, 200, "{body:#}");
-    let mut stl = Vec::new();
-    mend_geometry::io::write_stl(
-        &mut stl,
-        &mend_geometry::synth::PartKind::Die.nominal(),
-        mend_geometry::io::StlFormat::Binary,
-        "die",
-    )
-    .unwrap();
-    let form = reqwest::multipart::Form::new()
-        .part(
-            "nominal",
-            reqwest::multipart::Part::bytes(stl).file_name("die.stl"),
-        )
-        .text("parameters", "{}");
-    let created: Value = c
-        .http
-        .post(format!("{}/api/v1/jobs", c.base))
-        .bearer_auth(&c.token)
-        .multipart(form)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let id = created["job"]["id"].as_i64().expect("a job id");
+    let id = c.create_die_job().await;
     let (code, body) = c
-        .post(&format!("/api/v1/jobs/{id}/start"), &json!({}))
+        .post_json(&format!("/api/v1/jobs/{id}/start"), &json!({}))
         .await;
     assert_eq!(code, 200, "{body:#}");
     let deadline = Instant::now() + Duration::from_secs(300);
@@ -250,7 +197,7 @@ async fn a_stored_calibration_merges_the_real_shims_scans_and_survives_a_restart
         (plan_yaw[1] - yaw[1]).abs() < 1e-9,
         "the plan holds the stored axes: {plan:#}"
     );
-    let _ = c.post("/api/v1/cell/estop", &json!({})).await;
+    let _ = c.post_json("/api/v1/cell/estop", &json!({})).await;
     let _ = stop.send(());
     server.await.unwrap();
 

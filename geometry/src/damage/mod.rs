@@ -432,20 +432,7 @@ mod tests {
 
     /// A closed box [0, size]² × [0, height], outward faces.
     fn slab(size: f64, height: f64) -> TriMesh {
-        let p = |x: f64, y: f64, z: f64| Point3::new(x * size, y * size, z * height);
-        let quads = [
-            [p(0., 0., 0.), p(0., 1., 0.), p(1., 1., 0.), p(1., 0., 0.)],
-            [p(0., 0., 1.), p(1., 0., 1.), p(1., 1., 1.), p(0., 1., 1.)],
-            [p(0., 0., 0.), p(1., 0., 0.), p(1., 0., 1.), p(0., 0., 1.)],
-            [p(0., 1., 0.), p(0., 1., 1.), p(1., 1., 1.), p(1., 1., 0.)],
-            [p(0., 0., 0.), p(0., 0., 1.), p(0., 1., 1.), p(0., 1., 0.)],
-            [p(1., 0., 0.), p(1., 1., 0.), p(1., 1., 1.), p(1., 0., 1.)],
-        ];
-        let soup: Vec<[Point3; 3]> = quads
-            .iter()
-            .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
-            .collect();
-        TriMesh::weld(&soup, 0.0).0
+        TriMesh::cuboid(Vector3::new(size, size, height))
     }
 
     #[test]

@@ -21,20 +21,7 @@ use crate::config::Settings;
 
 /// A closed box `size` mm, corner at the origin, outward winding.
 pub fn block(size: Vector3) -> TriMesh {
-    let p = |x: f64, y: f64, z: f64| Point3::new(x * size.x, y * size.y, z * size.z);
-    let quads = [
-        [p(0., 0., 0.), p(0., 1., 0.), p(1., 1., 0.), p(1., 0., 0.)],
-        [p(0., 0., 1.), p(1., 0., 1.), p(1., 1., 1.), p(0., 1., 1.)],
-        [p(0., 0., 0.), p(1., 0., 0.), p(1., 0., 1.), p(0., 0., 1.)],
-        [p(0., 1., 0.), p(0., 1., 1.), p(1., 1., 1.), p(1., 1., 0.)],
-        [p(0., 0., 0.), p(0., 0., 1.), p(0., 1., 1.), p(0., 1., 0.)],
-        [p(1., 0., 0.), p(1., 1., 0.), p(1., 1., 1.), p(1., 0., 1.)],
-    ];
-    let soup: Vec<[Point3; 3]> = quads
-        .iter()
-        .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
-        .collect();
-    TriMesh::weld(&soup, 0.0).0
+    TriMesh::cuboid(size)
 }
 
 /// Points on the top face of the block every `step` mm, as a scanner sees it.

@@ -96,6 +96,18 @@ impl CellClient {
         self.get(&format!("/api/v1/jobs/{}/artifacts/{id}", job["job"]["id"]))
             .await
     }
+    /// POSTs `body` as JSON: (status, JSON reply or null).
+    pub async fn post_json(&self, path: &str, body: &Value) -> (u16, Value) {
+        let r = self
+            .http
+            .post(format!("{}{path}", self.base))
+            .bearer_auth(&self.token)
+            .json(body)
+            .send()
+            .await
+            .unwrap();
+        (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
+    }
     /// Polls the cell status until `ok(snapshot)`; returns the status.
     pub async fn wait_status(
         &self,
