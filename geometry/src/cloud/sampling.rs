@@ -76,7 +76,13 @@ pub fn sample_poisson_disk(mesh: &TriMesh, n: usize, seed: u64) -> PointCloud {
     if candidates.len() <= n {
         return candidates;
     }
-    let alive = eliminate(&candidates.points, n, mesh.area(), MAX_GRID_CELLS);
+    let alive = eliminate(
+        &candidates.points,
+        n,
+        mesh.area(),
+        MAX_GRID_CELLS,
+        MAX_PAIRS_PER_POINT,
+    );
     candidates.filter_by(&alive)
 }
 
@@ -90,7 +96,13 @@ pub fn sample_poisson_disk(mesh: &TriMesh, n: usize, seed: u64) -> PointCloud {
 /// go through a uniform grid of cells ≥ 2r_max: all neighbours of a point lie
 /// in its own cell and the 26 around it, and the grid costs two passes over
 /// the points to build, where a k-d tree query per removal dominated.
-fn eliminate(points: &[Point3], n: usize, area_mm2: f64, max_cells: usize) -> Vec<bool> {
+fn eliminate(
+    points: &[Point3],
+    n: usize,
+    area_mm2: f64,
+    max_cells: usize,
+    max_pairs_per_point: usize,
+) -> Vec<bool> {
     let m = points.len();
     let mut alive = vec![true; m];
     if m <= n {
@@ -105,24 +117,45 @@ fn eliminate(points: &[Point3], n: usize, area_mm2: f64, max_cells: usize) -> Ve
     }
     let r_min = r_max * (1.0 - (n as f64 / m as f64).powf(GAMMA)) * BETA;
     let reach = 2.0 * r_max;
-    let weight = |d: f64| -> u64 {
+    // Below one (d̂ ≥ r_min > 0), so a weight fits 32 fractional bits.
+    let weight = |d: f64| -> u32 {
         let d = d.max(r_min);
-        ((1.0 - d / reach).powi(ALPHA) * WEIGHT_ONE) as u64
+        ((1.0 - d / reach).powi(ALPHA) * WEIGHT_ONE) as u32
     };
     let grid = CellGrid::new(points, reach, max_cells);
 
     // Everything from here works on the grid's order, where a point's
     // neighbours sit a few cache lines away (their weights and flags too);
     // ties between equal weights still go by the original index.
+    //
+    // Each candidate's neighbours and the weights they contribute are found
+    // once, in parallel, and kept as one compressed row per candidate (on
+    // average ~18 pairs of 8 bytes: π·(2r_max)²·5n/A ≈ 18 for a flat
+    // surface, eq. 5). A removal then only walks its own row: rescanning the
+    // 27 cells around it (~50–90 points, 9 rows of the grid, each a cache miss
+    // of coordinates plus one into the cell table) and recomputing the
+    // distances took most of the single-threaded loop.
+    //
+    // A surface folded many times within the reach (duplicated faces, a
+    // crumpled mesh) would make the rows arbitrarily long: past
+    // `max_pairs_per_point` on average over a task's run of points, they are
+    // not kept and each removal rescans the cells instead (same pairs, same
+    // result).
+    let rows = NeighbourRows::new(&grid, reach, &weight, max_pairs_per_point);
+    let for_each_neighbour = |k: usize, f: &mut dyn FnMut(u32, u32)| match &rows {
+        Some(rows) => rows.row(k).iter().for_each(|&(j, w)| f(j, w)),
+        None => grid.for_each_within(&grid.sorted[k], reach, |j, d| {
+            let w = weight(d);
+            if j as usize != k && w > 0 {
+                f(j, w);
+            }
+        }),
+    };
     let key: Vec<u64> = (0..m)
         .into_par_iter()
         .map(|k| {
             let mut sum = 0u64;
-            grid.for_each_within(&grid.sorted[k], reach, |j, d| {
-                if j as usize != k {
-                    sum += weight(d);
-                }
-            });
+            for_each_neighbour(k, &mut |_, w| sum += u64::from(w));
             sum
         })
         .collect();
@@ -134,16 +167,92 @@ fn eliminate(points: &[Point3], n: usize, area_mm2: f64, max_cells: usize) -> Ve
         let Some(k) = heap.pop() else { break };
         alive_sorted[k as usize] = false;
         remaining -= 1;
-        grid.for_each_within(&grid.sorted[k as usize], reach, |j, d| {
-            if alive_sorted[j as usize] {
-                heap.decrease(j, weight(d));
-            }
-        });
+        // A removed neighbour's weight is never read again (it has no entry
+        // left in the queue), so it is lowered too rather than looked up.
+        for_each_neighbour(k as usize, &mut |j, w| heap.decrease(j, u64::from(w)));
     }
     for (&i, &a) in grid.order.iter().zip(&alive_sorted) {
         alive[i as usize] = a;
     }
     alive
+}
+
+/// For each point of a [`CellGrid`] (by its place in `sorted`), the other
+/// points within the elimination's reach and the nonzero weight each adds
+/// to it, in one flat array (compressed rows).
+struct NeighbourRows {
+    /// Row k is `pairs[starts[k]..starts[k + 1]]` (u32: half the cache
+    /// misses of a removal's look-up, and ~18 pairs a point stay far below
+    /// 2³² for any grid the elimination is given).
+    starts: Vec<u32>,
+    pairs: Vec<(u32, u32)>,
+}
+
+/// One task's run of rows: the length of each and their pairs end to end.
+type RowChunk = (Vec<usize>, Vec<(u32, u32)>);
+
+/// Points whose rows are gathered by one task of [`NeighbourRows::new`].
+const ROWS_PER_TASK: usize = 4096;
+/// Neighbour pairs kept per candidate at most, on average over a task's
+/// points (~18 expected on a surface, twice that on both sides of a wall
+/// thinner than the reach): 48 × 8 bytes per candidate, ~0.8 GB at the
+/// largest sampling (400k samples, 2M candidates); the benchmark's parts
+/// have ~16 (60–80 MB).
+const MAX_PAIRS_PER_POINT: usize = 48;
+
+impl NeighbourRows {
+    /// The rows, or None when a task's run of points has more than
+    /// `max_pairs_per_point` pairs each on average, or all of them 2³² or more.
+    fn new(
+        grid: &CellGrid,
+        reach: f64,
+        weight: &(impl Fn(f64) -> u32 + Sync),
+        max_pairs_per_point: usize,
+    ) -> Option<NeighbourRows> {
+        let m = grid.sorted.len();
+        // Each task gathers a run of rows into its own buffer; the buffers
+        // are then laid end to end in order.
+        let chunks: Vec<RowChunk> = (0..m.div_ceil(ROWS_PER_TASK))
+            .into_par_iter()
+            .map(|c| {
+                let rows = c * ROWS_PER_TASK..((c + 1) * ROWS_PER_TASK).min(m);
+                let budget = rows.len().saturating_mul(max_pairs_per_point);
+                let mut lengths = Vec::with_capacity(rows.len());
+                let mut pairs = Vec::new();
+                for k in rows {
+                    if pairs.len() > budget {
+                        return None;
+                    }
+                    let before = pairs.len();
+                    grid.for_each_within(&grid.sorted[k], reach, |j, d| {
+                        let w = weight(d);
+                        // A zero weight would change nothing when removed.
+                        if j as usize != k && w > 0 {
+                            pairs.push((j, w));
+                        }
+                    });
+                    lengths.push(pairs.len() - before);
+                }
+                (pairs.len() <= budget).then_some((lengths, pairs))
+            })
+            .collect::<Option<_>>()?;
+        let total: usize = chunks.iter().map(|(_, p)| p.len()).sum();
+        u32::try_from(total).ok()?;
+        let mut starts = Vec::with_capacity(m + 1);
+        let mut pairs = Vec::with_capacity(total);
+        starts.push(0);
+        for (lengths, chunk) in chunks {
+            for len in lengths {
+                starts.push(starts[starts.len() - 1] + len as u32);
+            }
+            pairs.extend_from_slice(&chunk);
+        }
+        Some(NeighbourRows { starts, pairs })
+    }
+
+    fn row(&self, k: usize) -> &[(u32, u32)] {
+        &self.pairs[self.starts[k] as usize..self.starts[k + 1] as usize]
+    }
 }
 
 /// Points bucketed by a uniform grid of cubic cells (counting sort by cell).
@@ -278,33 +387,33 @@ impl CellGrid {
 /// differ from the last one taken, and a pop costs a few pushes onto short
 /// vectors where a binary heap of every candidate sifted through ~20 levels
 /// of a table far larger than the cache.
-struct LazyMaxHeap<'a> {
+struct LazyMaxHeap {
     queue: RadixHeap,
     /// Current weight of each slot.
     key: Vec<u64>,
-    /// What breaks a tie between slots of equal weight (the larger wins).
-    tie: &'a [u32],
 }
 
-impl<'a> LazyMaxHeap<'a> {
-    fn new(key: Vec<u64>, tie: &'a [u32]) -> LazyMaxHeap<'a> {
+impl LazyMaxHeap {
+    /// `tie[slot]` breaks a tie between slots of equal weight (the larger
+    /// wins); each entry carries its own.
+    fn new(key: Vec<u64>, tie: &[u32]) -> LazyMaxHeap {
         let mut queue = RadixHeap::new();
         for (slot, (&k, &t)) in key.iter().zip(tie).enumerate() {
             queue.push(RadixHeap::entry(k, t, slot as u32));
         }
-        LazyMaxHeap { queue, key, tie }
+        LazyMaxHeap { queue, key }
     }
 
     /// The slot of the heaviest weight.
     fn pop(&mut self) -> Option<u32> {
         loop {
-            let (stored, slot) = RadixHeap::parts(self.queue.pop()?);
+            let (stored, tie, slot) = RadixHeap::parts(self.queue.pop()?);
             let current = self.key[slot as usize];
             if stored == current {
                 return Some(slot);
             }
-            self.queue
-                .push(RadixHeap::entry(current, self.tie[slot as usize], slot));
+            // The tie comes with the entry: one random read fewer.
+            self.queue.push(RadixHeap::entry(current, tie, slot));
         }
     }
 
@@ -339,10 +448,10 @@ impl RadixHeap {
         !((u128::from(weight) << 64) | (u128::from(tie) << 32) | u128::from(slot))
     }
 
-    /// (weight, slot) of an entry.
-    fn parts(entry: u128) -> (u64, u32) {
+    /// (weight, tie, slot) of an entry.
+    fn parts(entry: u128) -> (u64, u32, u32) {
         let v = !entry;
-        ((v >> 64) as u64, v as u32)
+        ((v >> 64) as u64, (v >> 32) as u32, v as u32)
     }
 
     fn bucket(&self, value: u128) -> usize {
@@ -456,11 +565,17 @@ mod tests {
         let candidates = sample_uniform(&mesh, n * CANDIDATE_FACTOR, 9);
         let expected = eliminate_brute_force(&candidates.points, n, mesh.area());
         assert_eq!(expected.iter().filter(|&&a| a).count(), n);
-        // Fine cells (2r_max) and cells coarsened by a tiny grid cap: the
-        // neighbour search must find exactly the same pairs either way.
+        // Fine cells (2r_max) and cells coarsened by a tiny grid cap, with
+        // the neighbour rows kept and with them refused (a rescan per
+        // removal): the same pairs must be found every way.
         for max_cells in [MAX_GRID_CELLS, 8] {
-            let got = eliminate(&candidates.points, n, mesh.area(), max_cells);
-            assert_eq!(got, expected, "grid capped at {max_cells} cells");
+            for max_pairs in [MAX_PAIRS_PER_POINT, 0] {
+                let got = eliminate(&candidates.points, n, mesh.area(), max_cells, max_pairs);
+                assert_eq!(
+                    got, expected,
+                    "grid capped at {max_cells} cells, {max_pairs} pairs"
+                );
+            }
         }
     }
 
@@ -469,7 +584,7 @@ mod tests {
         let points = vec![Point3::new(1.0, 2.0, 3.0); 10];
         // No area: nothing to spread over, but still n points and no panic.
         assert_eq!(
-            eliminate(&points, 4, 0.0, MAX_GRID_CELLS)
+            eliminate(&points, 4, 0.0, MAX_GRID_CELLS, MAX_PAIRS_PER_POINT)
                 .iter()
                 .filter(|&&a| a)
                 .count(),
@@ -477,7 +592,7 @@ mod tests {
         );
         // All coincident on a real area: weights tie, elimination still ends.
         assert_eq!(
-            eliminate(&points, 4, 10.0, MAX_GRID_CELLS)
+            eliminate(&points, 4, 10.0, MAX_GRID_CELLS, MAX_PAIRS_PER_POINT)
                 .iter()
                 .filter(|&&a| a)
                 .count(),
