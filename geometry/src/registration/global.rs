@@ -8,7 +8,8 @@
 //! few iterations of coarse ICP on a voxel-thinned scan, the best few
 //! distinct ones carried to the end of the coarse stage, and every one of
 //! those that the coarse voxel cannot tell from the best (trimmed residual
-//! and inlier share) is refined at the medium voxel, where the best wins.
+//! and inlier share) is scouted at the medium voxel, where the best wins
+//! and is refined to the end.
 //! ICP moves the scan onto samples of the nominal (whose normals are exact,
 //! from the CAD faces) and the result is inverted; the scan itself is never
 //! moved.
@@ -215,8 +216,8 @@ const KEEP_HYPOTHESES: usize = 8;
 /// nominal's surface at about the coarse voxel's density), the
 /// [`KEEP_HYPOTHESES`] best distinct ones by trimmed score carried to the
 /// end of the coarse stage, then those within [`COARSE_TIE_FACTOR`] of the
-/// best refined on the medium-thinned scan against `medium_target`, and the
-/// best medium result kept. Both targets are in Fn with unit normals; they
+/// best scouted on the medium-thinned scan against `medium_target` for
+/// [`MEDIUM_SCOUT_ITERATIONS`], and the best of those refined to the end. Both targets are in Fn with unit normals; they
 /// need not be the final samples (uniform samples do, and cost nothing).
 /// Returns the medium-stage result, checked against the RMS and inlier
 /// limits.
@@ -302,19 +303,51 @@ pub fn search(
         rotation_tolerance_rad: 1e-5,
         ..config.icp
     };
-    let (mid, residuals, coarse_iterations) = finalists
-        .into_par_iter()
-        .map(|coarse_result| {
-            let (mid, residuals) = icp_point_to_plane_with_residuals(
-                &medium,
-                &medium_target_view,
-                coarse_result.target_from_source,
-                &medium_icp,
-            );
-            (mid, residuals, coarse_result.iterations)
-        })
-        .min_by(|a, b| score(&a.0).total_cmp(&score(&b.0)))
-        .ok_or(AlignError::EmptyNominal)?;
+    // With several finalists, each is scouted for a few medium iterations
+    // and only the best goes on: a tie that the coarse voxel could not break
+    // is broken within these (the nut's finalists converge in 5–6 and rank
+    // the same after 4 as after 30), while a part whose finalists differ by
+    // its own symmetry (the revolved part, up to 8 turned copies of one
+    // placement) never converges in yaw, and refining every copy to the
+    // iteration limit tripled the search's time for nothing.
+    let (start, coarse_iterations, scout_iterations) = if finalists.len() == 1 {
+        let only = &finalists[0];
+        (only.target_from_source, only.iterations, 0)
+    } else {
+        let medium_scout_icp = IcpConfig {
+            max_iterations: MEDIUM_SCOUT_ITERATIONS,
+            ..medium_icp
+        };
+        let (scout, coarse_iterations) = finalists
+            .into_par_iter()
+            .map(|coarse_result| {
+                let scout = icp_point_to_plane(
+                    &medium,
+                    &medium_target_view,
+                    coarse_result.target_from_source,
+                    &medium_scout_icp,
+                );
+                (scout, coarse_result.iterations)
+            })
+            .min_by(|a, b| score(&a.0).total_cmp(&score(&b.0)))
+            .ok_or(AlignError::EmptyNominal)?;
+        (
+            scout.target_from_source,
+            coarse_iterations,
+            scout.iterations,
+        )
+    };
+    let rest_medium_icp = IcpConfig {
+        // At least one pass, for the residuals of the pose it ends on.
+        max_iterations: medium_icp
+            .max_iterations
+            .saturating_sub(scout_iterations)
+            .max(1),
+        ..medium_icp
+    };
+    let (mut mid, residuals) =
+        icp_point_to_plane_with_residuals(&medium, &medium_target_view, start, &rest_medium_icp);
+    mid.iterations += scout_iterations;
     finish(mid, residuals, coarse_iterations, tried, config)
 }
 
@@ -329,6 +362,9 @@ pub fn search(
 /// regions). At the 1 mm voxel the true pose scores best (0.199 against
 /// 0.200–0.202).
 const COARSE_TIE_FACTOR: f64 = 1.25;
+/// Medium-voxel iterations each of several finalists gets before all but
+/// the best are dropped.
+const MEDIUM_SCOUT_ITERATIONS: usize = 6;
 /// Converged coarse results closer than this to a better one are the same
 /// basin (mm, degrees): refining both would find the same pose twice.
 const SAME_POSE_MM: f64 = 0.5;
