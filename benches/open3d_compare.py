@@ -23,7 +23,7 @@ without rotational symmetry: bracket, wedge).
 Usage:
   pip install open3d-cpu numpy
   python3 benches/open3d_compare.py --mendcell target/release/mendcell \
-      [--cases die,bracket,wedge,revolved] [--work DIR] [--json OUT.json]
+      [--cases die,bracket,wedge,revolved] [--full-frames] [--work DIR] [--json OUT.json]
 
 Prints one line per case and the ratios ours / Open3D.
 """
@@ -168,6 +168,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--mendcell", default="target/release/mendcell")
     ap.add_argument("--cases", default="die,bracket,wedge,revolved")
+    ap.add_argument("--full-frames", action="store_true",
+                    help="full 2064 x 1544 PhoXi frames (~3.7M raw, ~130-180k cleaned points) instead of 1032 x 772")
     ap.add_argument("--damage", default="cavity")
     ap.add_argument("--work", default=None, help="where to write the cases (default: a temp dir)")
     ap.add_argument("--json", default=None, help="also write the figures here")
@@ -180,7 +182,8 @@ def main():
     for part in args.cases.split(","):
         case = os.path.join(work, part)
         if not os.path.exists(os.path.join(case, "truth.json")):
-            run([args.mendcell, "synth", "--part", part, "--damage", args.damage, "--seed", "5", "--out", case])
+            run([args.mendcell, "synth", "--part", part, "--damage", args.damage, "--seed", "5", "--out", case]
+                + (["--full-frames"] if args.full_frames else []))
         merged = os.path.join(case, "merged.ply")
         t0 = time.perf_counter()
         run([args.mendcell, "merge", "--plan", os.path.join(case, "plan.json"), "--out", merged])
