@@ -49,11 +49,8 @@ fn drifted_case() -> Drifted {
     let sims = simulate_views(&scene, &scanner, &default_scan_plan(), 21).expect("simulate");
     let views = sims
         .iter()
-        .map(|s| View {
-            alpha_deg: s.alpha_deg,
-            beta_deg: s.beta_deg,
-            cloud_in_scanner: s.cloud_in_scanner.clone(),
-        })
+        .cloned()
+        .map(mend_geometry::synth::SimView::into_view)
         .collect();
     // The drift: 0.5° about an oblique axis through the part (the point the
     // scanner looks at, 20 mm above the table centre) and 0.5 mm along an

@@ -59,11 +59,7 @@ fn time_the_sample_stage_branches() {
             simulate_views(&scene, &ScannerModel::default(), &default_scan_plan(), 5).unwrap();
         let views: Vec<View> = sims
             .into_iter()
-            .map(|s| View {
-                alpha_deg: s.alpha_deg,
-                beta_deg: s.beta_deg,
-                cloud_in_scanner: s.cloud_in_scanner,
-            })
+            .map(mend_geometry::synth::SimView::into_view)
             .collect();
         let merged = merge_views(
             &views,

@@ -540,11 +540,7 @@ fn scanned_damage_end_to_end() {
         .expect("simulate");
     let views: Vec<View> = sims
         .into_iter()
-        .map(|s| View {
-            alpha_deg: s.alpha_deg,
-            beta_deg: s.beta_deg,
-            cloud_in_scanner: s.cloud_in_scanner,
-        })
+        .map(mend_geometry::synth::SimView::into_view)
         .collect();
     let merged = merge_views(
         &views,

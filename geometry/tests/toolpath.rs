@@ -295,11 +295,7 @@ fn a_scanned_die_cavity_from_the_pipeline_meets_every_bar() {
         simulate_views(&scene, &ScannerModel::default(), &default_scan_plan(), 1)
             .expect("simulate")
             .into_iter()
-            .map(|s| View {
-                alpha_deg: s.alpha_deg,
-                beta_deg: s.beta_deg,
-                cloud_in_scanner: s.cloud_in_scanner,
-            })
+            .map(mend_geometry::synth::SimView::into_view)
             .collect();
     let merged = merge_views(
         &views,

@@ -263,6 +263,18 @@ pub struct SimView {
     pub truth: Vec<PointTruth>,
 }
 
+impl SimView {
+    /// The view as the merge takes it (its angles and cloud; the ground
+    /// truth stays behind).
+    pub fn into_view(self) -> crate::registration::merge::View {
+        crate::registration::merge::View {
+            alpha_deg: self.alpha_deg,
+            beta_deg: self.beta_deg,
+            cloud_in_scanner: self.cloud_in_scanner,
+        }
+    }
+}
+
 /// Which surface a ray met.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Surface {

@@ -27,14 +27,10 @@ pub fn run_scene(scene: ScanScene, scanner: &ScannerModel, seed: u64) -> Case {
     let views: Vec<View> = sims
         .into_iter()
         .enumerate()
-        .map(|(v, s)| {
+        .map(|(v, mut s)| {
             origin.extend((0..s.truth.len()).map(|i| (v, i)));
-            truth.extend(s.truth);
-            View {
-                alpha_deg: s.alpha_deg,
-                beta_deg: s.beta_deg,
-                cloud_in_scanner: s.cloud_in_scanner,
-            }
+            truth.append(&mut s.truth);
+            s.into_view()
         })
         .collect();
     let merged = merge_views(

@@ -112,14 +112,7 @@ pub fn run_offline(
         &synth::default_scan_plan(),
         7,
     )?;
-    let views: Vec<View> = sims
-        .into_iter()
-        .map(|s| View {
-            alpha_deg: s.alpha_deg,
-            beta_deg: s.beta_deg,
-            cloud_in_scanner: s.cloud_in_scanner,
-        })
-        .collect();
+    let views: Vec<View> = sims.into_iter().map(synth::SimView::into_view).collect();
     let raw_points: usize = views.iter().map(|v| v.cloud_in_scanner.len()).sum();
     let merged = merge_views(
         &views,
