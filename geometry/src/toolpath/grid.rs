@@ -51,6 +51,26 @@ impl Grid {
         )
     }
 
+    /// Highest value within `radius` (mm) of (x, y): what a flat disc of
+    /// that radius rests on (the mill's drop height, the holder's clearance).
+    pub fn max_in_disk(&self, x: f64, y: f64, radius: f64) -> f64 {
+        let mut best = f64::NEG_INFINITY;
+        if let (Some((i0, i1)), Some((j0, j1))) = (
+            self.range_x(x - radius, x + radius),
+            self.range_y(y - radius, y + radius),
+        ) {
+            for j in j0..=j1 {
+                for i in i0..=i1 {
+                    let (qx, qy) = self.xy(i, j);
+                    if (qx - x).powi(2) + (qy - y).powi(2) <= radius * radius {
+                        best = best.max(self.at(i, j));
+                    }
+                }
+            }
+        }
+        best
+    }
+
     /// Index range of samples whose coordinate lies in `[lo, hi]` along x.
     pub fn range_x(&self, lo: f64, hi: f64) -> Option<(usize, usize)> {
         range(self.x0, self.cell, self.nx, lo, hi)

@@ -284,7 +284,7 @@ pub(crate) fn plan(
                 let path = [(x - half, y), (x, y), (x + half, y)];
                 // Enter just above what the passes so far left under the
                 // cutter (a rapid may not touch it).
-                let left = max_in_disk(&machined, x - half, y, radius + half);
+                let left = machined.max_in_disk(x - half, y, radius + half);
                 let spot_pass = Pass {
                     entry_above: (left - finish.at(x - half, y)).max(0.0) + 0.05,
                     ..pass
@@ -382,25 +382,6 @@ fn rest_positions(
         }
     }
     out
-}
-
-/// Highest value of `h` within `radius` of (x, y).
-fn max_in_disk(h: &Grid, x: f64, y: f64, radius: f64) -> f64 {
-    let mut best = f64::NEG_INFINITY;
-    if let (Some((i0, i1)), Some((j0, j1))) = (
-        h.range_x(x - radius, x + radius),
-        h.range_y(y - radius, y + radius),
-    ) {
-        for j in j0..=j1 {
-            for i in i0..=i1 {
-                let (qx, qy) = h.xy(i, j);
-                if (qx - x).powi(2) + (qy - y).powi(2) <= radius * radius {
-                    best = best.max(h.at(i, j));
-                }
-            }
-        }
-    }
-    best
 }
 
 /// Eight directions of a pattern search.

@@ -295,25 +295,6 @@ pub(crate) fn sweep(h: &mut Grid, a: &Point3, b: &Point3, r: f64) -> (f64, f64) 
     (deepest, volume)
 }
 
-/// Highest material within `radius` of (x, y).
-fn max_in_disk(h: &Grid, x: f64, y: f64, radius: f64) -> f64 {
-    let mut best = f64::NEG_INFINITY;
-    if let (Some((i0, i1)), Some((j0, j1))) = (
-        h.range_x(x - radius, x + radius),
-        h.range_y(y - radius, y + radius),
-    ) {
-        for j in j0..=j1 {
-            for i in i0..=i1 {
-                let (qx, qy) = h.xy(i, j);
-                if (qx - x).powi(2) + (qy - y).powi(2) <= radius * radius {
-                    best = best.max(h.at(i, j));
-                }
-            }
-        }
-    }
-    best
-}
-
 type MillResult = (MillCheck, PointCloud, Vec<f64>);
 
 fn simulate_mill(
@@ -387,7 +368,7 @@ fn simulate_mill(
                 if holder_bottom <= sim.stock_max {
                     let hit = [a, b]
                         .iter()
-                        .any(|q| max_in_disk(&sim.h, q.x, q.y, holder_r) > q.z + tool.stickout_mm);
+                        .any(|q| sim.h.max_in_disk(q.x, q.y, holder_r) > q.z + tool.stickout_mm);
                     if hit {
                         check.holder_collisions += 1;
                     }
