@@ -17,16 +17,10 @@ pub struct CellClient {
 }
 
 impl CellClient {
+    /// GET `path` as JSON (fails the test on a body that is not JSON).
     pub async fn get(&self, path: &str) -> Value {
-        self.http
-            .get(format!("{}{path}", self.base))
-            .bearer_auth(&self.token)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap()
+        let body = self.text(path).await;
+        serde_json::from_str(&body).unwrap_or_else(|e| panic!("GET {path}: {e}: {body}"))
     }
     pub async fn text(&self, path: &str) -> String {
         self.http
