@@ -547,23 +547,53 @@ try {
     return `${ms} ms (${note}); ${timing.count} display requests, ${(timing.bytes / 1e6).toFixed(1)} MB, slowest ${timing.slowestMs.toFixed(0)} ms; ms since navigation start: ${timing.marks}`;
   }, ['views: job to the milling gate']);
   await step('views: milling moves the position along the toolpath', async () => {
-    await page.click('[data-testid=approve]');
-    await page.waitForFunction(() => window.mendcell.viewer?.marker.visible, null, { timeout: 15000 });
+    // Everything the page shows while the program runs is recorded as it
+    // happens (a MutationObserver per element), so a page that renders
+    // slowly on a loaded box is judged on what it showed, not on what is
+    // still on screen when the test gets to look.
+    await page.evaluate(() => {
+      const seen = { pos: [], markers: [], lines: [], maxChips: 0 };
+      window.__milling = seen;
+      const record = () => {
+        const pos = document.querySelector('#cellbar-pos')?.textContent;
+        if (pos && pos !== seen.pos.at(-1)) seen.pos.push(pos);
+        const marker = window.mendcell.viewer?.marker;
+        if (marker?.visible) {
+          const m = marker.position.toArray().map((v) => v.toFixed(4)).join(',');
+          if (m !== seen.markers.at(-1)) seen.markers.push(m);
+        }
+        const progress = document.querySelector('[data-testid=progress]:not([hidden])');
+        const line = (progress?.textContent ?? '').match(/program line \d+ of \d+/)?.[0];
+        if (line) {
+          if (line !== seen.lines.at(-1)) seen.lines.push(line);
+          seen.maxChips = Math.max(seen.maxChips, progress.querySelectorAll('[data-testid=stages] .badge').length);
+        }
+      };
+      const watch = new MutationObserver(record);
+      watch.observe(document.body, { childList: true, characterData: true, subtree: true });
+      seen.stop = () => watch.disconnect();
+      record();
+    });
     const first = await page.textContent('#cellbar-pos');
-    await page.waitForFunction((p0) => document.querySelector('#cellbar-pos').textContent !== p0, first, { timeout: 10000 });
-    const m1 = await page.evaluate(() => window.mendcell.viewer.marker.position.toArray());
-    await page.waitForTimeout(600);
-    const m2 = await page.evaluate(() => window.mendcell.viewer.marker.position.toArray());
-    check(m1.some((v, i) => Math.abs(v - m2[i]) > 1e-6), `the marker stayed at ${m1}`);
-    // The progress bar follows the program line by line.
-    await page.waitForFunction(() => /program line \d+ of \d+/.test(document.querySelector('[data-testid=progress]:not([hidden])')?.textContent ?? ''), null, { timeout: 10000 });
-    await page.waitForTimeout(500);
-    const chips = await page.$$eval('[data-testid=stages] .badge', (bs) => bs.map((b) => b.textContent));
-    check(chips.length <= 3, `the progress shows a chip per program line: ${chips.join(' | ')}`);
+    await page.click('[data-testid=approve]');
+    const seen = async () => page.evaluate(() => {
+      const s = window.__milling;
+      return { pos: s.pos.length, markers: s.markers.length, lines: s.lines.length, maxChips: s.maxChips, last: s.pos.at(-1), marker: s.markers.at(-1), line: s.lines.at(-1) };
+    });
+    try {
+      await page.waitForFunction(() => {
+        const s = window.__milling;
+        return s.pos.length >= 3 && s.markers.length >= 2 && s.lines.length >= 2;
+      }, null, { timeout: 60000 });
+    } catch (e) {
+      throw new Error(`while milling the page showed ${JSON.stringify(await seen())}: ${e.message}`);
+    }
     await shot(page, '22-views-milling.png');
-    const bar = await page.textContent('#cellbar-pos');
+    const s = await seen();
+    check(s.maxChips <= 3, `the progress showed ${s.maxChips} chips: a chip per program line`);
     await waitState(page, fid, 'awaiting_approval:print', 60000);
-    return `bar ${first} → ${bar}; marker ${m1.map((v) => v.toFixed(1))} → ${m2.map((v) => v.toFixed(1))}`;
+    await page.evaluate(() => window.__milling.stop());
+    return `bar ${first} → ${s.last} (${s.pos} positions shown); marker at ${s.markers} points along the toolpath, last ${s.marker}; progress ${s.line} (${s.lines} lines shown)`;
   }, ['views: job to the milling gate']);
   await step('views: deposition gate, arc on, e-stop', async () => {
     await page.waitForSelector('[data-testid=gate]:not([hidden]) [data-testid=approve]', { timeout: 15000 });
