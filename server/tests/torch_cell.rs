@@ -306,6 +306,8 @@ async fn driver_reopens_a_lost_link_and_needs_hello_after() {
     let bridge = PtaBridge::with_reopen(first, Box::new(open), TorchTables::default(), ACK);
     bridge.hello().await.unwrap();
     bridge.pilot(true).await.unwrap();
+    bridge.arc(true).await.unwrap();
+    assert!(bridge.status().borrow().arc);
     // Unplug: the link closes.
     plugged.store(false, std::sync::atomic::Ordering::SeqCst);
     bridges.lock().unwrap().clear();
@@ -323,6 +325,14 @@ async fn driver_reopens_a_lost_link_and_needs_hello_after() {
         .as_deref()
         .unwrap()
         .contains("link closed"));
+    // An unplugged bridge is unpowered or its watchdog drops the relays:
+    // the status does not keep showing a burning arc nobody can reach.
+    let st = bridge.status().borrow().clone();
+    assert!(!st.arc && !st.pilot && !st.powder, "{st:?}");
+    assert!(
+        st.fault.as_deref().unwrap().contains("drops every relay"),
+        "{st:?}"
+    );
     assert!(bridge.pilot(true).await.is_err());
     tokio::time::sleep(Duration::from_secs(2)).await;
     assert!(!bridge.status().borrow().connected, "nothing to reopen yet");

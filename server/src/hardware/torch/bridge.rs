@@ -192,6 +192,36 @@ impl Inner {
             s.connected = false;
             s.fault = Some(message);
         });
+        self.fail_pending(error);
+    }
+
+    /// The link is gone (closed, unplugged, a read or write failed): the
+    /// bridge is unpowered (its relays drop at once) or hears no heartbeat
+    /// (its watchdog drops them within 300 ms, firmware/pta_bridge). The
+    /// status shows them off, as the hardware guarantees, rather than the
+    /// last commanded state of a device nobody can reach. A bridge that
+    /// still talks but makes no sense (`garbage`, a missed acknowledgement)
+    /// keeps its last known relays: nothing guarantees those are off.
+    fn link_gone(&self, error: HardwareError) {
+        let message = format!(
+            "{error}; the bridge drops every relay when it loses power or hears nothing for 300 ms"
+        );
+        let tables = &self.tables;
+        self.status.send_modify(|s| {
+            s.connected = false;
+            s.fault = Some(message);
+            s.pilot = false;
+            s.arc = false;
+            s.powder = false;
+            s.current_code = 0;
+            s.current_a = tables.current.value(0);
+            s.gas_code = 0;
+            s.gas_l_per_min = tables.gas.value(0);
+        });
+        self.fail_pending(error);
+    }
+
+    fn fail_pending(&self, error: HardwareError) {
         let pending: Vec<_> = self
             .pending
             .lock()
@@ -245,7 +275,7 @@ impl Inner {
             Ok(Ok(reply)) => reply,
             Ok(Err(e)) => {
                 self.forget(seq);
-                self.fail_link(e.clone());
+                self.link_gone(e.clone());
                 return Err(e);
             }
             Err(_) => {
@@ -477,14 +507,14 @@ where
                 ));
             }
             Ok(LineRead::Eof) => {
-                inner.fail_link(HardwareError::NotConnected {
+                inner.link_gone(HardwareError::NotConnected {
                     device: DEVICE,
                     detail: "the bridge link closed; check the USB cable".into(),
                 });
                 return;
             }
             Err(e) => {
-                inner.fail_link(HardwareError::NotConnected {
+                inner.link_gone(HardwareError::NotConnected {
                     device: DEVICE,
                     detail: format!("reading from the bridge failed ({e}); check the USB cable"),
                 });
