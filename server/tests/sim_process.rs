@@ -334,6 +334,109 @@ async fn the_daemon_runs_on_mendcell_sim_and_a_killed_simulator_latches_the_cell
         "one cavity: {:#}",
         report["damage"]
     );
+
+    // Job 2 goes on: milled, re-scanned, and then every cable is pulled
+    // while its deposition program runs. The job fails at `print` with the
+    // reason, the cell latches with the arc off, and when the simulator is
+    // back nothing resumes: the job stays failed, no program runs.
+    c.wait_state(
+        second,
+        "awaiting_approval:machine",
+        Duration::from_secs(120),
+    )
+    .await;
+    let (code, body) = c.post(&format!("/api/v1/jobs/{second}/approve")).await;
+    assert_eq!(code, 200, "{body}");
+    c.wait_state(second, "awaiting_approval:print", Duration::from_secs(600))
+        .await;
+    let (code, body) = c.post(&format!("/api/v1/jobs/{second}/approve")).await;
+    assert_eq!(code, 200, "{body}");
+    let depositing = c
+        .wait_status(
+            "the arc burning in the deposition program",
+            Duration::from_secs(120),
+            |s| {
+                s["torch"]["arc"] == true
+                    && s["program"]
+                        .as_str()
+                        .is_some_and(|p| p.starts_with(&format!("job-{second}/deposit")))
+            },
+        )
+        .await;
+    let killed_ms = now_ms();
+    drop(sim);
+    eprintln!(
+        "sim killed mid-deposition at line {}, arc {}, pilot {}",
+        depositing["snapshot"]["motion"]["program_line"],
+        depositing["snapshot"]["torch"]["arc"],
+        depositing["snapshot"]["torch"]["pilot"]
+    );
+    let latched = c
+        .wait_status(
+            "the cell latched after the kill mid-deposition",
+            Duration::from_secs(10),
+            |s| s["estop"] == true && s["torch"]["connected"] == false,
+        )
+        .await;
+    let snap = &latched["snapshot"];
+    let reaction_ms = snap["time_ms"].as_u64().unwrap().saturating_sub(killed_ms);
+    assert!(
+        reaction_ms <= 300,
+        "latched {reaction_ms} ms after the kill: {snap:#}"
+    );
+    assert_eq!(snap["torch"]["arc"], false, "{snap:#}");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let job = loop {
+        let job = c.get(&format!("/api/v1/jobs/{second}")).await;
+        let state = job["job"]["state"].as_str().unwrap_or("").to_owned();
+        if state.starts_with("failed") {
+            break job;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "job {second} did not fail after the kill mid-deposition: {state}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(
+        job["job"]["state"], "failed:print",
+        "{:#}",
+        job["transitions"]
+    );
+    let why = job["transitions"].as_array().unwrap().last().unwrap()["why"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    eprintln!("job {second} failed: {why}");
+    assert!(
+        why.contains("deposit") && (why.contains("link") || why.contains("connected")),
+        "the failure names the program and the lost link: {why}"
+    );
+    let sim = spawn_sim(&sim_config, &links, &format!("127.0.0.1:{port}"));
+    let back = c
+        .wait_status(
+            "the devices reconnected after the kill mid-deposition",
+            Duration::from_secs(30),
+            all_connected,
+        )
+        .await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let still = c.get("/api/v1/cell/status").await;
+    let s = &still["snapshot"];
+    assert_eq!(s["estop"], true, "latched until an operator resets: {s:#}");
+    assert_eq!(s["program"], Value::Null, "no program runs: {s:#}");
+    assert_eq!(s["torch"]["arc"], false, "{s:#}");
+    assert_eq!(s["torch"]["pilot"], false, "{s:#}");
+    assert_eq!(
+        s["motion"]["position"], back["snapshot"]["motion"]["position"],
+        "no axis moved after the reconnect"
+    );
+    let job = c.get(&format!("/api/v1/jobs/{second}")).await;
+    assert_eq!(
+        job["job"]["state"], "failed:print",
+        "the job waits for an operator: {:#}",
+        job["transitions"]
+    );
     drop(sim);
     let _ = stop.send(());
     server.await.unwrap().unwrap();
