@@ -33,7 +33,8 @@ pub enum BenchCommand {
     /// Stream N lines of 0.1 mm segments into a simulated KFLOP or grbl
     /// through a pty and print lines/s and the lowest buffer fill after the
     /// first second. Exit status 1 when the buffer ran dry, a line was
-    /// refused or the rate fell short of --rate.
+    /// refused or the rate fell short of --rate (with
+    /// --timing-report-only, only a refused line or an overrun fails).
     Stream(StreamArgs),
     /// Merge six full frames with `mendcell merge` and report its wall time
     /// and peak memory against the goals (≤ 10 s, ≤ 2 GB).
@@ -57,6 +58,11 @@ pub struct StreamArgs {
     /// Lines per second the simulated machine consumes (sets the time scale).
     #[arg(long, default_value_t = 5000.0)]
     pub rate: f64,
+    /// Print the rate and the buffer figures without holding them to the
+    /// goal (for a shared CI box, where another build can stall either
+    /// end of the pty); an overrun or a refused line still fails.
+    #[arg(long)]
+    pub timing_report_only: bool,
 }
 
 /// Runs a `bench` subcommand.
@@ -267,6 +273,14 @@ async fn stream(
     )?;
     if sim_stats.overrun || !sim_stats.bad_commands.is_empty() {
         bail!("the controller buffer was overrun or refused commands");
+    }
+    if args.timing_report_only {
+        writeln!(
+            out,
+            "  timing reported only (--timing-report-only): the goal is {} lines/s with the buffer never empty after the first second",
+            args.rate
+        )?;
+        return Ok(());
     }
     if min_fill == Some(0) {
         bail!("the controller buffer ran dry after the first second");
