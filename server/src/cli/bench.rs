@@ -169,6 +169,7 @@ async fn stream(
         link_timeout_ms: base.link_timeout_ms.max(1000),
         ..base.clone()
     };
+    let probe = StallProbe::start();
     let dir = tempfile::tempdir().context("temporary directory for the pty link")?;
     let link = dir.path().join("controller");
     let connector = Endpoint::Serial {
@@ -179,20 +180,29 @@ async fn stream(
     let recorder = NoActions;
     let (report, sim_stats, stream_stats) = match args.controller {
         Controller::Kflop => {
-            let sim = kflop_sim::start(&settings, &link).context("simulated KFLOP")?;
+            let (sim, _sim_thread) = {
+                let (settings, link) = (settings.clone(), link.clone());
+                on_own_thread(move || kflop_sim::start(&settings, &link))
+                    .context("simulated KFLOP")?
+            };
             let driver = kflop::Kflop::spawn(settings.clone(), connector)?;
             wait_connected(&driver).await?;
             let report = driver.run_program(&program, &recorder).await?;
             (report, sim.stats(), driver.stream_stats())
         }
         Controller::Grbl => {
-            let sim = grbl_sim::start(&settings, &link).context("simulated grbl")?;
+            let (sim, _sim_thread) = {
+                let (settings, link) = (settings.clone(), link.clone());
+                on_own_thread(move || grbl_sim::start(&settings, &link))
+                    .context("simulated grbl")?
+            };
             let driver = grbl::Grbl::spawn(settings.clone(), connector)?;
             wait_connected(&driver).await?;
             let report = driver.run_program(&program, &recorder).await?;
             (report, sim.stats(), driver.stream_stats())
         }
     };
+    let stalls = probe.finish();
     let StreamStats { last_sent, .. } = stream_stats;
     let first = sim_stats.fill_trace.first().map(|(t, _, _)| *t);
     let (min_fill, sustained) = match (first, last_sent) {
@@ -243,13 +253,22 @@ async fn stream(
             "  min buffer fill: run shorter than one second, not measured"
         )?,
     }
+    let mut summary = None;
     if let (Some(first), Some(last)) = (first, last_sent) {
         let from = first + Duration::from_secs(1);
-        let t = trace_summary(&sim_stats, from, last);
+        let t = trace_summary(&sim_stats, &stalls, from, last);
         writeln!(
             out,
             "  buffer empty in {} of {} samples after the first second: {} right after the simulator's 1 ms clock ticked > {LATE_MS} ms late (the box did not run it), {} with it on time",
             t.empty, t.samples, t.empty_after_late_tick, t.empty - t.empty_after_late_tick
+        )?;
+        writeln!(
+            out,
+            "  the whole machine: a probe thread (sleeps 1 ms, no I/O) saw {} gaps > {LATE_MS} ms, longest {:.1} ms; CPU time stolen by the hypervisor {}; {} of the empty samples came within {STALL_SHADOW_MS} ms after such a gap",
+            stalls.gaps.len(),
+            stalls.longest_ms(),
+            stalls.steal_text(),
+            t.empty_after_machine_stall
         )?;
         writeln!(
             out,
@@ -264,6 +283,7 @@ async fn stream(
             )?;
         }
         writeln!(out, "  load average {}", load_average())?;
+        summary = Some(t);
     }
     writeln!(
         out,
@@ -283,7 +303,11 @@ async fn stream(
         return Ok(());
     }
     if min_fill == Some(0) {
-        bail!("the controller buffer ran dry after the first second");
+        bail!(
+            "the controller buffer ran dry after the first second ({} empty samples, {} of them right after the whole machine stalled)",
+            summary.as_ref().map_or(0, |t| t.empty),
+            summary.as_ref().map_or(0, |t| t.empty_after_machine_stall)
+        );
     }
     if let Some(r) = sustained {
         if r < args.rate * 0.95 {
@@ -296,15 +320,161 @@ async fn stream(
     Ok(())
 }
 
+/// Keeps the simulator's runtime thread alive; stops it when dropped.
+struct SimThread {
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for SimThread {
+    fn drop(&mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+}
+
+/// Starts a simulator on a runtime and an OS thread of its own, as a real
+/// controller runs beside its host: a busy streamer task on the bench's
+/// runtime then cannot hold back the simulated machine's clock (which the
+/// simulator would catch up in one step, draining its buffer as no real
+/// controller does), and the simulator cannot hold back the streamer.
+fn on_own_thread<H: Send + 'static>(
+    start: impl FnOnce() -> std::io::Result<H> + Send + 'static,
+) -> anyhow::Result<(H, SimThread)> {
+    let (handle_tx, handle_rx) = std::sync::mpsc::channel();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let thread = std::thread::Builder::new()
+        .name("controller-sim".into())
+        .spawn(move || {
+            let runtime = match tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+            {
+                Ok(r) => r,
+                Err(e) => {
+                    let _ = handle_tx.send(Err(e));
+                    return;
+                }
+            };
+            runtime.block_on(async move {
+                let _ = handle_tx.send(start());
+                let _ = stopped.await;
+            });
+        })
+        .context("cannot start the simulator's thread")?;
+    let guard = SimThread {
+        stop: Some(stop),
+        thread: Some(thread),
+    };
+    let handle = handle_rx
+        .recv()
+        .context("the simulator's thread ended before it started")??;
+    Ok((handle, guard))
+}
+
 /// A tick this much later than the one before means the box did not run
 /// the simulator (it ticks every 1 ms).
 const LATE_MS: u64 = 4;
+
+/// An empty sample this soon after the probe saw the whole machine stall
+/// is that stall's doing: the refill it held back is still on its way.
+const STALL_SHADOW_MS: u64 = 20;
+
+/// A plain thread that sleeps 1 ms at a time, does no I/O and shares no
+/// lock with the streamer or the simulator: when it wakes late, the whole
+/// machine (the kernel, the hypervisor) did not run this process, and no
+/// host could have refilled a controller in that time.
+struct StallProbe {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: std::thread::JoinHandle<Vec<(Instant, Duration)>>,
+    steal_at_start: Option<u64>,
+}
+
+struct Stalls {
+    /// (when the probe woke, how long it had been away).
+    gaps: Vec<(Instant, Duration)>,
+    /// CPU time the hypervisor took from this VM during the run, in ticks
+    /// of 10 ms (`steal` in /proc/stat), when the kernel reports it.
+    steal_ticks: Option<u64>,
+}
+
+impl StallProbe {
+    fn start() -> StallProbe {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let thread = std::thread::spawn(move || {
+            let late = Duration::from_millis(LATE_MS);
+            let mut gaps = Vec::new();
+            let mut last = Instant::now();
+            while !flag.load(Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(1));
+                let now = Instant::now();
+                if now - last > late {
+                    gaps.push((now, now - last));
+                }
+                last = now;
+            }
+            gaps
+        });
+        StallProbe {
+            stop,
+            thread,
+            steal_at_start: steal_ticks(),
+        }
+    }
+
+    fn finish(self) -> Stalls {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let gaps = self.thread.join().unwrap_or_default();
+        let steal_ticks = match (self.steal_at_start, steal_ticks()) {
+            (Some(a), Some(b)) => Some(b.saturating_sub(a)),
+            _ => None,
+        };
+        Stalls { gaps, steal_ticks }
+    }
+}
+
+impl Stalls {
+    fn longest_ms(&self) -> f64 {
+        self.gaps
+            .iter()
+            .map(|(_, d)| d.as_secs_f64() * 1e3)
+            .fold(0.0, f64::max)
+    }
+
+    fn steal_text(&self) -> String {
+        self.steal_ticks
+            .map_or_else(|| "unknown".to_owned(), |t| format!("{} ms", t * 10))
+    }
+
+    /// Whether `at` falls in a stall or within STALL_SHADOW_MS after one.
+    fn shadows(&self, at: Instant) -> bool {
+        let shadow = Duration::from_millis(STALL_SHADOW_MS);
+        self.gaps
+            .iter()
+            .any(|&(woke, gap)| at + gap >= woke && at <= woke + shadow)
+    }
+}
+
+/// The `steal` column of the aggregate `cpu` line of /proc/stat.
+fn steal_ticks() -> Option<u64> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let cpu = stat.lines().find(|l| l.starts_with("cpu "))?;
+    cpu.split_whitespace().nth(8)?.parse().ok()
+}
 
 struct TraceSummary {
     samples: usize,
     empty: usize,
     /// Empty samples taken right after a late tick.
     empty_after_late_tick: usize,
+    /// Empty samples in or just after a stall of the whole machine.
+    empty_after_machine_stall: usize,
     late_ticks: usize,
     longest_gap_ms: f64,
 }
@@ -313,7 +483,7 @@ struct TraceSummary {
 /// empty, and how many of those came right after a late tick (the
 /// simulator samples every 1 ms tick: a longer gap is the box not running
 /// it, and the machine time it catches up ran with no host either).
-fn trace_summary(stats: &SimStats, from: Instant, to: Instant) -> TraceSummary {
+fn trace_summary(stats: &SimStats, stalls: &Stalls, from: Instant, to: Instant) -> TraceSummary {
     let inside: Vec<_> = stats
         .fill_trace
         .iter()
@@ -324,6 +494,10 @@ fn trace_summary(stats: &SimStats, from: Instant, to: Instant) -> TraceSummary {
         samples: inside.len(),
         empty: inside.iter().filter(|(_, fill, _)| *fill == 0).count(),
         empty_after_late_tick: 0,
+        empty_after_machine_stall: inside
+            .iter()
+            .filter(|(t, fill, _)| *fill == 0 && stalls.shadows(*t))
+            .count(),
         late_ticks: 0,
         longest_gap_ms: 0.0,
     };
