@@ -251,11 +251,21 @@ function yesno(v, on = 'on', off = 'off', cls = 'on') { return badge(v ? on : of
 
 function cellPanels(s) {
   const m = s.motion ?? {}, t = s.torch ?? {}, sc = s.scanner ?? {}, p = m.position ?? {};
-  const dev = (name, ok) => [h('dt', { text: name }), h('dd', {}, badge(ok ? 'connected' : 'disconnected', ok ? 'ok' : 'bad'))];
+  // Each device with how the daemon reaches it (serial, pty, socket, shim
+  // URL; simulated or not) and, when it is down, why.
+  const devices = s.devices ?? {};
+  const dev = (key, name, ok, why) => {
+    const d = devices[key];
+    const link = !d ? null : d.link === 'sim' ? 'simulated in the daemon' : d.simulated ? `simulated, over ${d.link}` : d.link;
+    return [h('dt', { text: name }), h('dd', { 'data-testid': `device-${key}` },
+      badge(ok ? 'connected' : 'disconnected', ok ? 'ok' : 'bad'), link ? badge(link, d.simulated ? 'info' : '') : null,
+      d?.detail ? h('div', { class: 'muted small', text: d.detail }) : null,
+      !ok && why ? h('div', { class: 'small', 'data-testid': `device-${key}-why`, text: why }) : null)];
+  };
   return [
     h('section', { class: 'panel', 'data-testid': 'devices' }, h('h2', { text: 'Devices' }),
-      h('dl', { class: 'kv' }, ...dev('Motion (KFLOP)', m.connected), ...dev('PTA torch bridge', t.connected),
-        ...dev('Scanner', sc.connected), h('dt', { text: 'Cell' }), h('dd', { text: s.kind || '—' }),
+      h('dl', { class: 'kv' }, ...dev('motion', 'Motion', m.connected, m.alarm), ...dev('torch', 'PTA torch bridge', t.connected, t.fault),
+        ...dev('scanner', 'Scanner', sc.connected, null), h('dt', { text: 'Cell' }), h('dd', { 'data-testid': 'cell-kind', text: s.kind || '—' }),
         h('dt', { text: 'E-stop' }), h('dd', {}, yesno(s.estop, 'LATCHED', 'clear', 'bad'),
           s.estop ? h('button', { type: 'button', class: 'primary', 'data-testid': 'reset', disabled: !session.canOperate(),
             style: 'margin-left:10px', onclick: () => resetCell(), text: 'Reset e-stop' }) : null),

@@ -220,7 +220,16 @@ try {
       await page.waitForFunction(async () => !(await window.mendcell.api('GET', '/api/v1/cell/status')).snapshot.estop, null, { timeout: 10000, polling: 300 });
       reset = '; e-stop was latched at start-up and is reset from the cell page';
     }
-    return `cell panel shows motion ${await page.textContent('[data-testid=motion-state]')}, arc ${arc}${reset}`;
+    // Each device says how the daemon reaches it (the in-process simulated cell here).
+    const links = [];
+    for (const d of ['motion', 'torch', 'scanner']) {
+      const text = await page.innerText(`[data-testid=device-${d}]`);
+      check(/connected/.test(text) && /simulated/.test(text), `device ${d} shows ${text}`);
+      links.push(`${d}: ${text.replace(/\s+/g, ' ').trim()}`);
+    }
+    const kind = await page.textContent('[data-testid=cell-kind]');
+    check(kind === 'sim', `the cell kind shows ${kind}`);
+    return `cell panel shows motion ${await page.textContent('[data-testid=motion-state]')}, arc ${arc}${reset}; ${links.join('; ')}`;
   });
 
   await step('login page', async () => {
