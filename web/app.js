@@ -296,11 +296,31 @@ function cellPanels(s) {
 function cellView() {
   const grid = h('div', { class: 'grid cols-3', 'data-testid': 'cell-panels' });
   const running = h('p', { class: 'muted' });
-  view.append(h('h1', { text: 'Cell' }), running, grid);
+  const calibration = h('section', { class: 'panel', 'data-testid': 'calibration', style: 'margin-top:16px' },
+    h('h2', { text: 'Calibration' }), h('p', { class: 'muted', text: 'Loading…' }));
+  view.append(h('h1', { text: 'Cell' }), running, grid, calibration);
   const draw = (s) => grid.replaceChildren(...cellPanels(s));
+  // What the next scan is merged with (thesis §3.2.2); new calibrations
+  // come from measurements through POST /api/v1/cell/calibration. A daemon
+  // without a cell (`hardware: none`) has none to show.
+  const showCalibration = () => api('GET', '/api/v1/cell/calibration').then((c) => {
+    const u = c.in_use, v3 = (v) => v.map((x) => fmt(x, 3)).join(', ');
+    const m = u.machine_from_scanner;
+    const what = u.version === 'sim-default' ? 'the simulated scanner\'s own'
+      : u.version === 'uncalibrated' ? 'none stored yet: the [table] config and the default scanner pose' : 'stored';
+    calibration.replaceChildren(h('h2', { text: 'Calibration' }),
+      h('dl', { class: 'kv' },
+        h('dt', { text: 'In use' }), h('dd', { 'data-testid': 'calibration-version' }, badge(u.version, 'info'), ` ${what}`),
+        h('dt', { text: 'Scanner origin in F0' }), h('dd', { class: 'mono', text: `${v3([m[0][3], m[1][3], m[2][3]])} mm` }),
+        h('dt', { text: 'Yaw axis (A)' }), h('dd', { class: 'mono', text: `through ${v3(u.t_alpha)} mm, along ${v3(u.yaw_axis)}` }),
+        h('dt', { text: 'Pitch axis (B)' }), h('dd', { class: 'mono', text: `through ${v3(u.t_beta)} mm, along ${v3(u.pitch_axis)}` }),
+        h('dt', { text: 'Newest stored' }), h('dd', { text: c.stored ? `${c.stored.version} by ${c.stored.created_by}, ${age(c.stored.created_at)}` : 'none' })));
+  }, (e) => calibration.replaceChildren(h('h2', { text: 'Calibration' }), h('p', { class: 'muted', text: `No calibration: ${e.message}` })));
   refreshCell().then((s) => {
     if (!s) return;
     draw(s.snapshot);
+    if (s.hardware === 'none') calibration.replaceChildren(h('h2', { text: 'Calibration' }), h('p', { class: 'muted', text: 'This daemon runs without a cell: no calibration.' }));
+    else showCalibration();
     running.textContent = s.running_jobs.length ? `Running: job ${s.running_jobs.join(', ')}` : 'No job is running.';
   });
   let last = 0;

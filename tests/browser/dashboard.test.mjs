@@ -227,6 +227,10 @@ try {
       check(/connected/.test(text) && /simulated/.test(text), `device ${d} shows ${text}`);
       links.push(`${d}: ${text.replace(/\s+/g, ' ').trim()}`);
     }
+    await page.waitForSelector('[data-testid=calibration-version]');
+    const cal = await page.innerText('[data-testid=calibration-version]');
+    check(/sim-default/.test(cal), `the calibration in use shows ${cal}`);
+    links.push(`calibration ${cal}`);
     const kind = await page.textContent('[data-testid=cell-kind]');
     check(kind === 'sim', `the cell kind shows ${kind}`);
     return `cell panel shows motion ${await page.textContent('[data-testid=motion-state]')}, arc ${arc}${reset}; ${links.join('; ')}`;
