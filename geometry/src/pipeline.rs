@@ -235,6 +235,42 @@ pub struct ScanToDamage {
     pub scan_spacing_mm: f64,
 }
 
+/// The damaged points of a scan, as the damage cloud artifact carries them.
+#[derive(Debug, Clone)]
+pub struct DamagedPoints {
+    /// The damaged clean-scan points (F0, mm), with their normals and colours.
+    pub cloud: PointCloud,
+    /// Each point's damage region id.
+    pub region: Vec<i32>,
+    /// Each point's depth below the nominal, in whole micrometres (positive:
+    /// material missing), integer so a PLY reader needs no float property.
+    pub depth_um: Vec<i32>,
+}
+
+impl ScanToDamage {
+    /// The points the extraction assigned to a damage region.
+    pub fn damaged_points(&self) -> DamagedPoints {
+        let damaged: Vec<usize> = (0..self.clean_scan.len())
+            .filter(|&i| self.damage.region_of[i].is_some())
+            .collect();
+        DamagedPoints {
+            cloud: self.clean_scan.select(&damaged),
+            region: damaged
+                .iter()
+                .map(|&i| self.damage.region_of[i].map_or(-1, |r| r as i32))
+                .collect(),
+            depth_um: damaged
+                .iter()
+                .map(|&i| {
+                    (-self.damage.signed_distance_mm[i] * 1000.0)
+                        .round()
+                        .clamp(i32::MIN as f64, i32::MAX as f64) as i32
+                })
+                .collect(),
+        }
+    }
+}
+
 /// Runs clean → (sample ‖ global alignment) → extract → fine alignment
 /// without the damage → extract.
 pub fn scan_to_damage(

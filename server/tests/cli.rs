@@ -299,13 +299,15 @@ fn synth_then_repair_writes_the_outputs_and_finds_the_damage() {
     for key in ["clean", "sample", "align", "extract", "total"] {
         assert!(report["timings_ms"][key].as_f64().is_some(), "timing {key}");
     }
-    // damage.ply carries the region id of every point.
+    // damage.ply carries the region id and the depth of every point.
     let damage = mend_geometry::io::read_ply_file(&result.join("damage.ply")).unwrap();
     let vertex = damage.header.element("vertex").unwrap();
-    assert!(
-        vertex.properties.iter().any(|p| p.name == "region"),
-        "{vertex:?}"
-    );
+    for name in ["region", "depth_um"] {
+        assert!(
+            vertex.properties.iter().any(|p| p.name == name),
+            "no {name}: {vertex:?}"
+        );
+    }
     assert_eq!(
         damage.cloud.len() as u64,
         report["damage"]["points"].as_u64().unwrap()

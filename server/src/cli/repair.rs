@@ -312,28 +312,21 @@ fn write_outputs(dir: &Path, result: &ScanToDamage) -> anyhow::Result<()> {
         &[],
         &clean_options,
     )?;
-    let damaged: Vec<usize> = (0..result.clean_scan.len())
-        .filter(|&i| result.damage.region_of[i].is_some())
-        .collect();
-    let cloud = result.clean_scan.select(&damaged);
-    let region: Vec<i32> = damaged
-        .iter()
-        .map(|&i| result.damage.region_of[i].map_or(-1, |r| r as i32))
-        .collect();
-    let depth: Vec<i32> = damaged
-        .iter()
-        .map(|&i| {
-            (-result.damage.signed_distance_mm[i] * 1000.0)
-                .round()
-                .clamp(i32::MIN as f64, i32::MAX as f64) as i32
-        })
-        .collect();
+    let damaged = result.damaged_points();
     let damage_options = PlyWriteOptions {
         comments: vec!["mendcell repair: damaged points, F0, mm; region = damage region id; depth_um = depth below nominal in micrometres".into()],
-        extra_int_properties: vec![("region".into(), region), ("depth_um".into(), depth)],
+        extra_int_properties: vec![
+            ("region".into(), damaged.region),
+            ("depth_um".into(), damaged.depth_um),
+        ],
         ..PlyWriteOptions::default()
     };
-    io::write_ply_file(&dir.join("damage.ply"), &cloud, &[], &damage_options)?;
+    io::write_ply_file(
+        &dir.join("damage.ply"),
+        &damaged.cloud,
+        &[],
+        &damage_options,
+    )?;
     Ok(())
 }
 

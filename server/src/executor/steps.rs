@@ -419,26 +419,14 @@ pub async fn extract(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
 
 /// The damaged points with their region id and depth (µm below nominal).
 fn damage_cloud(result: &ScanToDamage) -> anyhow::Result<Vec<u8>> {
-    let damaged: Vec<usize> = (0..result.clean_scan.len())
-        .filter(|&i| result.damage.region_of[i].is_some())
-        .collect();
-    let cloud = result.clean_scan.select(&damaged);
-    let region: Vec<i32> = damaged
-        .iter()
-        .map(|&i| result.damage.region_of[i].map_or(-1, |r| r as i32))
-        .collect();
-    let depth: Vec<i32> = damaged
-        .iter()
-        .map(|&i| {
-            (-result.damage.signed_distance_mm[i] * 1000.0)
-                .round()
-                .clamp(i32::MIN as f64, i32::MAX as f64) as i32
-        })
-        .collect();
+    let damaged = result.damaged_points();
     ply_bytes(
-        &cloud,
+        &damaged.cloud,
         "mendcell extract: damaged points, F0, mm; region = damage region id; depth_um = depth below nominal in micrometres",
-        vec![("region".into(), region), ("depth_um".into(), depth)],
+        vec![
+            ("region".into(), damaged.region),
+            ("depth_um".into(), damaged.depth_um),
+        ],
     )
 }
 
