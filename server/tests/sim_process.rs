@@ -137,6 +137,58 @@ fn all_connected(s: &Value) -> bool {
         && s["scanner"]["connected"] == true
 }
 
+/// Waits for the cell to latch after the simulator was killed at
+/// `killed_ms`: within 300 ms, the arc off, the torch saying why it is down.
+/// The latched snapshot.
+async fn wait_latched(c: &CellClient, what: &str, killed_ms: u64) -> Value {
+    let latched = c
+        .wait_status(what, Duration::from_secs(10), |s| {
+            s["estop"] == true && s["torch"]["connected"] == false
+        })
+        .await;
+    let snap = latched["snapshot"].clone();
+    let reaction_ms = snap["time_ms"].as_u64().unwrap().saturating_sub(killed_ms);
+    eprintln!("{what}: {reaction_ms} ms after the kill");
+    assert!(
+        reaction_ms <= 300,
+        "latched {reaction_ms} ms after the kill: {snap:#}"
+    );
+    assert_eq!(snap["torch"]["arc"], false, "{snap:#}");
+    assert!(
+        snap["torch"]["fault"]
+            .as_str()
+            .is_some_and(|f| !f.is_empty()),
+        "the torch says why it is down: {snap:#}"
+    );
+    snap
+}
+
+/// Waits up to 30 s for job `id` to fail; asserts it failed as `want`
+/// (`failed:scan`, …) and returns the reason of its last transition.
+async fn wait_failed(c: &CellClient, id: i64, want: &str) -> String {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let job = loop {
+        let job = c.get(&format!("/api/v1/jobs/{id}")).await;
+        let state = job["job"]["state"].as_str().unwrap_or("").to_owned();
+        if state.starts_with("failed") {
+            break job;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "job {id} did not fail: it is {state}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(job["job"]["state"], want, "{:#}", job["transitions"]);
+    let why = job["transitions"].as_array().unwrap().last().unwrap()["why"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    assert!(!why.is_empty(), "the failure has a reason");
+    eprintln!("job {id} {want}: {why}");
+    why
+}
+
 fn now_ms() -> u64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
@@ -208,27 +260,7 @@ async fn the_daemon_runs_on_mendcell_sim_and_a_killed_simulator_latches_the_cell
     .await;
     let killed_ms = now_ms();
     drop(sim);
-    let latched = c
-        .wait_status(
-            "the cell latched after the kill",
-            Duration::from_secs(10),
-            |s| s["estop"] == true && s["torch"]["connected"] == false,
-        )
-        .await;
-    let snap = &latched["snapshot"];
-    let reaction_ms = snap["time_ms"].as_u64().unwrap().saturating_sub(killed_ms);
-    eprintln!("sim killed: the daemon latched the cell {reaction_ms} ms later");
-    assert!(
-        reaction_ms <= 300,
-        "latched {reaction_ms} ms after the kill: {snap:#}"
-    );
-    assert_eq!(snap["torch"]["arc"], false, "{snap:#}");
-    assert!(
-        snap["torch"]["fault"]
-            .as_str()
-            .is_some_and(|f| !f.is_empty()),
-        "the torch says why it is down: {snap:#}"
-    );
+    wait_latched(&c, "the cell latched after the kill", killed_ms).await;
     let motion_down = c
         .wait_status("motion stopped", Duration::from_secs(5), |s| {
             s["motion"]["state"] != "running"
@@ -238,32 +270,7 @@ async fn the_daemon_runs_on_mendcell_sim_and_a_killed_simulator_latches_the_cell
         motion_down["snapshot"]["motion"]["connected"], false,
         "{motion_down:#}"
     );
-    let deadline = Instant::now() + Duration::from_secs(30);
-    let job = loop {
-        let job = c.get(&format!("/api/v1/jobs/{first}")).await;
-        if job["job"]["state"]
-            .as_str()
-            .unwrap_or("")
-            .starts_with("failed")
-        {
-            break job;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "job {first} did not fail: {job:#}"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    };
-    assert_eq!(
-        job["job"]["state"], "failed:scan",
-        "{:#}",
-        job["transitions"]
-    );
-    let why = job["transitions"].as_array().unwrap().last().unwrap()["why"]
-        .as_str()
-        .unwrap()
-        .to_owned();
-    assert!(!why.is_empty(), "the failure has a reason");
+    wait_failed(&c, first, "failed:scan").await;
 
     // The simulator comes back on the same links and port: the daemon
     // reconnects by itself, and an operator reset re-arms the cell.
@@ -371,43 +378,13 @@ async fn the_daemon_runs_on_mendcell_sim_and_a_killed_simulator_latches_the_cell
         depositing["snapshot"]["torch"]["arc"],
         depositing["snapshot"]["torch"]["pilot"]
     );
-    let latched = c
-        .wait_status(
-            "the cell latched after the kill mid-deposition",
-            Duration::from_secs(10),
-            |s| s["estop"] == true && s["torch"]["connected"] == false,
-        )
-        .await;
-    let snap = &latched["snapshot"];
-    let reaction_ms = snap["time_ms"].as_u64().unwrap().saturating_sub(killed_ms);
-    assert!(
-        reaction_ms <= 300,
-        "latched {reaction_ms} ms after the kill: {snap:#}"
-    );
-    assert_eq!(snap["torch"]["arc"], false, "{snap:#}");
-    let deadline = Instant::now() + Duration::from_secs(30);
-    let job = loop {
-        let job = c.get(&format!("/api/v1/jobs/{second}")).await;
-        let state = job["job"]["state"].as_str().unwrap_or("").to_owned();
-        if state.starts_with("failed") {
-            break job;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "job {second} did not fail after the kill mid-deposition: {state}"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    };
-    assert_eq!(
-        job["job"]["state"], "failed:print",
-        "{:#}",
-        job["transitions"]
-    );
-    let why = job["transitions"].as_array().unwrap().last().unwrap()["why"]
-        .as_str()
-        .unwrap()
-        .to_owned();
-    eprintln!("job {second} failed: {why}");
+    wait_latched(
+        &c,
+        "the cell latched after the kill mid-deposition",
+        killed_ms,
+    )
+    .await;
+    let why = wait_failed(&c, second, "failed:print").await;
     assert!(
         why.contains("deposit") && (why.contains("link") || why.contains("connected")),
         "the failure names the program and the lost link: {why}"
