@@ -206,19 +206,24 @@ impl Inner {
         let message = format!(
             "{error}; the bridge drops every relay when it loses power or hears nothing for 300 ms"
         );
-        let tables = &self.tables;
         self.status.send_modify(|s| {
             s.connected = false;
             s.fault = Some(message);
-            s.pilot = false;
-            s.arc = false;
-            s.powder = false;
-            s.current_code = 0;
-            s.current_a = tables.current.value(0);
-            s.gas_code = 0;
-            s.gas_l_per_min = tables.gas.value(0);
+            self.relays_dropped(s);
         });
         self.fail_pending(error);
+    }
+
+    /// What the bridge does on a watchdog trip, a boot or a power loss:
+    /// every relay off, both set-points zero.
+    fn relays_dropped(&self, s: &mut TorchStatus) {
+        s.pilot = false;
+        s.arc = false;
+        s.powder = false;
+        s.current_code = 0;
+        s.current_a = self.tables.current.value(0);
+        s.gas_code = 0;
+        s.gas_l_per_min = self.tables.gas.value(0);
     }
 
     fn fail_pending(&self, error: HardwareError) {
@@ -435,16 +440,8 @@ impl Inner {
         let name = event.split_ascii_whitespace().next().unwrap_or("");
         match name {
             "WATCHDOG" | "BOOT" => {
-                let tables = &self.tables;
                 self.status.send_modify(|s| {
-                    // The bridge dropped every relay and zeroed the set-points.
-                    s.pilot = false;
-                    s.arc = false;
-                    s.powder = false;
-                    s.current_code = 0;
-                    s.current_a = tables.current.value(0);
-                    s.gas_code = 0;
-                    s.gas_l_per_min = tables.gas.value(0);
+                    self.relays_dropped(s);
                     s.watchdog_tripped = true;
                 });
             }
