@@ -63,7 +63,7 @@ fn idle(estop: bool, at: AxesPosition) -> CellSnapshot {
     s
 }
 
-/// "Runs" the step's program: one snapshot per move, 80 ms apart (200 ms
+/// "Runs" the step's program: one snapshot per move, 80 ms apart (600 ms
 /// when depositing).
 async fn run_program(
     ctx: &StepContext,
@@ -121,8 +121,10 @@ async fn run_program(
             r.announce(CellEvent::CellStatus { snapshot: s });
         }
         ctx.progress("running the program", i as f64 / moves.len().max(1) as f64);
-        // Deposition is slower, so a test can look at the cell mid-program.
-        tokio::time::sleep(Duration::from_millis(if deposit { 200 } else { 80 })).await;
+        // Deposition is slower, so a test can look at the cell mid-program
+        // and press e-stop before it ends: at 200 ms a move the program
+        // was over before a loaded CI box got to the e-stop.
+        tokio::time::sleep(Duration::from_millis(if deposit { 600 } else { 80 })).await;
     }
     if let Some(r) = runner {
         r.announce(CellEvent::CellStatus {
