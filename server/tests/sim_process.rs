@@ -312,29 +312,9 @@ async fn the_daemon_runs_on_mendcell_sim_and_a_killed_simulator_latches_the_cell
         );
         tokio::time::sleep(Duration::from_millis(250)).await;
     };
-    let artifact = |kind: &str| {
-        job["artifacts"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .filter(|a| a["kind"] == kind)
-            .map(|a| a["id"].as_i64().unwrap())
-            .max()
-            .unwrap()
-    };
-    let plan = c
-        .get(&format!(
-            "/api/v1/jobs/{second}/artifacts/{}",
-            artifact("scan_plan")
-        ))
-        .await;
+    let plan = c.artifact_json(&job, "scan_plan").await;
     assert_eq!(plan["calibration_version"], "sim-default", "{plan:#}");
-    let report = c
-        .get(&format!(
-            "/api/v1/jobs/{second}/artifacts/{}",
-            artifact("report")
-        ))
-        .await;
+    let report = c.artifact_json(&job, "report").await;
     assert_eq!(
         report["damage"]["regions"].as_array().unwrap().len(),
         1,
