@@ -22,15 +22,16 @@ use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use futures_util::future::BoxFuture;
+use mend_cell::{AxesPosition, CellSnapshot, MotionState};
 use mend_geometry::io::{PlyWriteOptions, StlFormat};
 use mend_geometry::math::{Matrix4, Point3, Vector3};
 use mend_geometry::{PointCloud, TriMesh};
 use mendcell::app::{shutdown_signal, Application};
 use mendcell::events::CellEvent;
-use mendcell::hardware::{AxesPosition, CellSnapshot, MotionState};
-use mendcell::jobs::runner::{NewArtifact, StepError};
-use mendcell::jobs::Runner;
-use mendcell::jobs::{Step, StepContext, StepExecutor, StepOutput};
+use mendcell::jobs::Step;
+use mendcell::runner::Runner;
+use mendcell::runner::{NewArtifact, StepError};
+use mendcell::runner::{StepContext, StepExecutor, StepOutput};
 use mendcell::Settings;
 
 struct Fixture {
@@ -106,7 +107,7 @@ async fn run_program(
         s.job_id = Some(ctx.job_id);
         if deposit {
             s.deposition_armed = true;
-            s.clearance_unit = mendcell::hardware::ClearanceUnit::Down;
+            s.clearance_unit = mend_cell::ClearanceUnit::Down;
             s.torch.pilot = true;
             s.torch.powder = true;
             s.torch.arc = m.feed_mm_per_min.is_some();

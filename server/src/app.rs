@@ -14,7 +14,7 @@ use tokio::sync::{broadcast, watch};
 use crate::artifacts::{ArtifactError, ArtifactStore};
 use crate::config::Settings;
 use crate::http::{self, AppState};
-use crate::jobs::{Runner, RunnerError, StepExecutor};
+use crate::runner::{Runner, RunnerError, StepExecutor};
 use crate::store::{Store, StoreError};
 
 /// Why the daemon could not start or stopped with an error.
@@ -73,7 +73,7 @@ impl Application {
         settings: Settings,
         executor: Arc<dyn StepExecutor>,
         events: broadcast::Sender<crate::events::CellEvent>,
-        cell: Option<Arc<crate::hardware::runtime::CellRuntime>>,
+        cell: Option<Arc<mend_cell::runtime::CellRuntime>>,
     ) -> Result<Application, ServeError> {
         let data_dir = settings.server.data_dir.clone();
         std::fs::create_dir_all(&data_dir).map_err(|source| ServeError::DataDir {
@@ -122,9 +122,9 @@ impl Application {
             settings: Arc::new(settings.clone()),
         };
         if let Some(cell) = &cell {
-            tokio::spawn(crate::hardware::publish::publish_status(
+            tokio::spawn(mend_cell::publish::publish_status(
                 cell.snapshot(),
-                events_for_status,
+                crate::events::cell_sink(&events_for_status),
                 settings.cell.status_hz,
             ));
         }

@@ -24,15 +24,15 @@ pub struct Settings {
     pub align: crate::scan_settings::AlignSettings,
     pub damage: crate::scan_settings::DamageSettings,
     /// How the daemon runs a job on the cell: scan views, re-scan tolerances.
-    pub job: crate::executor::JobSettings,
-    /// The PTA torch bridge, the scanner shim and the cell's interlocks (issue #7).
-    pub torch: crate::hardware::torch::TorchSettings,
-    pub scanner: crate::hardware::scanner::ScannerSettings,
-    pub cell: crate::hardware::cell::CellSettings,
+    pub job: crate::executor::settings::JobSettings,
+    /// The PTA torch bridge, the scanner shim and the cell's interlocks (crate mend-cell).
+    pub torch: mend_cell::torch::TorchSettings,
+    pub scanner: mend_cell::scanner::ScannerSettings,
+    pub cell: mend_cell::cell::CellSettings,
     /// The simulated world behind `kind = "sim"` devices.
-    pub sim: crate::hardware::runtime::SimSettings,
-    /// Motion controller and machine limits (see `hardware/motion/settings.rs`).
-    pub motion: crate::hardware::motion::settings::MotionSettings,
+    pub sim: mend_cell::sim_settings::SimSettings,
+    /// Motion controller and machine limits (see `cell/src/motion/settings.rs`).
+    pub motion: mend_cell::motion::settings::MotionSettings,
     pub mtconnect: crate::plant_settings::MtconnectSettings,
     pub webhooks: crate::plant_settings::WebhookSettings,
     pub metrics: crate::plant_settings::MetricsSettings,
@@ -44,6 +44,35 @@ pub struct Settings {
 }
 
 impl Settings {
+    /// What the cell is configured with: its own sections, the table from
+    /// `[table]` and the cutter in the spindle from `[toolpath.mill]`.
+    pub fn cell_sections(&self) -> mend_cell::config::CellSections {
+        mend_cell::config::CellSections {
+            motion: self.motion.clone(),
+            torch: self.torch.clone(),
+            scanner: self.scanner.clone(),
+            cell: self.cell.clone(),
+            sim: self.sim.clone(),
+            table: self.table.kinematics(),
+            spindle_tool: self.toolpath.mill.tool,
+        }
+    }
+
+    /// The full configuration the toolpath planner takes: `[toolpath]`, the
+    /// `[post]` table, the `[table]` calibration and the job's name for the
+    /// comments.
+    pub fn toolpath_config(&self, job: &str) -> mend_geometry::toolpath::ToolpathConfig {
+        let mut cfg = self.toolpath.clone();
+        cfg.post = self.post.clone();
+        cfg.table = self.table.kinematics();
+        cfg.job = job.to_owned();
+        // One source for the gas times: the programs dwell what the cell's
+        // interlock enforces ([torch]), so the cell never refuses its own arc.
+        cfg.deposit.preflow_s = self.torch.pre_flow_s;
+        cfg.deposit.postflow_s = self.torch.post_flow_s;
+        cfg
+    }
+
     /// The geometry configuration of the scan-to-damage sequence.
     pub fn repair_config(&self) -> mend_geometry::pipeline::RepairConfig {
         crate::scan_settings::repair_config(
@@ -203,7 +232,7 @@ impl Settings {
                 expected: "0 to 0.1 mm (larger merges real features of a part)",
             });
         }
-        if let Err((key, value, expected)) = crate::hardware::cell::check_settings(self) {
+        if let Err((key, value, expected)) = self.cell_sections().check() {
             return Err(ConfigError::OutOfRange {
                 path: path.to_owned(),
                 key,
@@ -211,7 +240,16 @@ impl Settings {
                 expected,
             });
         }
-        crate::plant_settings::validate(&self.mtconnect, &self.webhooks, &self.fleet, path)?;
+        if let Err((key, value, expected)) =
+            crate::plant_settings::validate(&self.mtconnect, &self.webhooks, &self.fleet)
+        {
+            return Err(ConfigError::OutOfRange {
+                path: path.to_owned(),
+                key,
+                value,
+                expected,
+            });
+        }
         Ok(())
     }
 }
@@ -251,5 +289,50 @@ mod tests {
         );
         let err = Settings::load(Path::new("/nonexistent/mendcell.toml")).unwrap_err();
         assert!(matches!(err, ConfigError::Read { .. }), "{err}");
+    }
+
+    fn rejected_key(toml: &str) -> &'static str {
+        match Settings::from_toml(toml, Path::new("c.toml")) {
+            Err(ConfigError::OutOfRange { key, .. }) => key,
+            other => panic!("{toml:?} was not refused as out of range: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn out_of_range_torch_scanner_and_cell_settings_are_refused() {
+        assert_eq!(
+            rejected_key("[torch]\npre_flow_s = -1.0"),
+            "torch.pre_flow_s"
+        );
+        assert_eq!(
+            rejected_key("[torch]\ncurrent_a = [[0.0, 0.0], [40.0, 10.0]]"),
+            "torch.current_a"
+        );
+        assert_eq!(
+            rejected_key("[torch]\nack_timeout_ms = 0"),
+            "torch.ack_timeout_ms"
+        );
+        assert_eq!(rejected_key("[scanner]\nurl = \"ftp://x\""), "scanner.url");
+        assert_eq!(
+            rejected_key("[scanner]\nlaser_power = 5000"),
+            "scanner.laser_power"
+        );
+        assert_eq!(rejected_key("[cell]\nstatus_hz = 0.5"), "cell.status_hz");
+        assert_eq!(
+            rejected_key("[cell]\nclearance_up_code = 100"),
+            "cell.clearance_up_code"
+        );
+        assert_eq!(
+            rejected_key("[cell]\nclearance_up_code = 110\nclearance_down_code = 110"),
+            "cell.clearance_down_code"
+        );
+    }
+
+    #[test]
+    fn unknown_torch_kind_is_a_parse_error() {
+        assert!(matches!(
+            Settings::from_toml("[torch]\nkind = \"usb\"", Path::new("c.toml")),
+            Err(ConfigError::Parse { .. })
+        ));
     }
 }

@@ -3,7 +3,9 @@
 //! `job:<id>` (one job), `cell` (status, faults, e-stop) and `position`
 //! (machine position only).
 
+use mend_cell::events::{DeviceEvent, EventSink};
 use serde::Serialize;
+use tokio::sync::broadcast;
 
 use crate::store::{JobRecord, TransitionRecord};
 
@@ -29,13 +31,11 @@ pub enum CellEvent {
     /// The e-stop was triggered.
     EStop { by: String },
     /// The cell's latest device status (topic `cell`), sent at `cell.status_hz`.
-    CellStatus {
-        snapshot: crate::hardware::CellSnapshot,
-    },
+    CellStatus { snapshot: mend_cell::CellSnapshot },
     /// The machine position alone (topic `position`), at `cell.status_hz`.
     Position {
-        position: crate::hardware::AxesPosition,
-        state: crate::hardware::MotionState,
+        position: mend_cell::AxesPosition,
+        state: mend_cell::MotionState,
         program_line: Option<u64>,
         time_ms: u64,
     },
@@ -68,6 +68,38 @@ impl CellEvent {
             None => topic == "cell",
         }
     }
+}
+
+impl From<DeviceEvent> for CellEvent {
+    fn from(e: DeviceEvent) -> CellEvent {
+        match e {
+            DeviceEvent::EStop { by } => CellEvent::EStop { by },
+            DeviceEvent::Status { snapshot } => CellEvent::CellStatus {
+                snapshot: *snapshot,
+            },
+            DeviceEvent::Position {
+                position,
+                state,
+                program_line,
+                time_ms,
+            } => CellEvent::Position {
+                position,
+                state,
+                program_line,
+                time_ms,
+            },
+            DeviceEvent::Fault { device, message } => CellEvent::Fault { device, message },
+        }
+    }
+}
+
+/// The sink the cell sends its events to: each goes onto the daemon's feed
+/// as a [`CellEvent`] at once (nobody listening is not an error).
+pub fn cell_sink(events: &broadcast::Sender<CellEvent>) -> EventSink {
+    let events = events.clone();
+    EventSink::new(move |e| {
+        let _ = events.send(CellEvent::from(e));
+    })
 }
 
 /// Whether `topic` is one clients may subscribe to.

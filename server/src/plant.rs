@@ -1,4 +1,4 @@
-//! Plant integration (issue #9), wired together: one listener on the
+//! Plant integration, wired together: one listener on the
 //! `CellEvent` broadcast feeds the MTConnect agent, the metrics and the
 //! webhook deliveries.
 

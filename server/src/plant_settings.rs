@@ -1,13 +1,9 @@
-//! Settings of the plant integration (issue #9): `[mtconnect]`, `[webhooks]`
+//! Settings of the plant integration: `[mtconnect]`, `[webhooks]`
 //! and `[metrics]` in config.toml. Every default here is the value shown in
 //! the shipped config.toml (a test in `config.rs` keeps the two equal).
 
-use std::path::Path;
-
 use ipnet::IpNet;
 use serde::{Deserialize, Serialize};
-
-use crate::config::ConfigError;
 
 /// `[mtconnect]`: the MTConnect agent served at `/mtconnect`.
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
@@ -92,18 +88,11 @@ pub struct FleetSettings {
     pub cell_id: String,
 }
 
-fn out_of_range(
-    path: &Path,
-    key: &'static str,
-    value: impl ToString,
-    expected: &'static str,
-) -> ConfigError {
-    ConfigError::OutOfRange {
-        path: path.to_owned(),
-        key,
-        value: value.to_string(),
-        expected,
-    }
+/// A value out of range: the key, the value, what is expected.
+pub type OutOfRange = (&'static str, String, &'static str);
+
+fn out_of_range(key: &'static str, value: impl ToString, expected: &'static str) -> OutOfRange {
+    (key, value.to_string(), expected)
 }
 
 /// Checks the ranges the types cannot express.
@@ -111,8 +100,7 @@ pub fn validate(
     mtconnect: &MtconnectSettings,
     webhooks: &WebhookSettings,
     fleet: &FleetSettings,
-    path: &Path,
-) -> Result<(), ConfigError> {
+) -> Result<(), OutOfRange> {
     if fleet.cell_id.len() > 64
         || !fleet
             .cell_id
@@ -120,7 +108,6 @@ pub fn validate(
             .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
     {
         return Err(out_of_range(
-            path,
             "fleet.cell_id",
             &fleet.cell_id,
             "at most 64 characters: letters, digits, - _ .",
@@ -128,7 +115,6 @@ pub fn validate(
     }
     if !(16..=16_777_216).contains(&mtconnect.buffer_size) {
         return Err(out_of_range(
-            path,
             "mtconnect.buffer_size",
             mtconnect.buffer_size,
             "16 to 16777216 observations",
@@ -142,7 +128,6 @@ pub fn validate(
     };
     if !uuid_ok(&mtconnect.device_uuid) {
         return Err(out_of_range(
-            path,
             "mtconnect.device_uuid",
             &mtconnect.device_uuid,
             "1 to 255 characters: letters, digits, - _ . :",
@@ -150,7 +135,6 @@ pub fn validate(
     }
     if !uuid_ok(&mtconnect.device_name) {
         return Err(out_of_range(
-            path,
             "mtconnect.device_name",
             &mtconnect.device_name,
             "1 to 255 characters: letters, digits, - _ . :",
@@ -158,7 +142,6 @@ pub fn validate(
     }
     if !(100..=3_600_000).contains(&mtconnect.heartbeat_ms) {
         return Err(out_of_range(
-            path,
             "mtconnect.heartbeat_ms",
             mtconnect.heartbeat_ms,
             "100 ms to 1 hour",
@@ -166,7 +149,6 @@ pub fn validate(
     }
     if !(1..=100).contains(&webhooks.max_attempts) {
         return Err(out_of_range(
-            path,
             "webhooks.max_attempts",
             webhooks.max_attempts,
             "1 to 100",
@@ -174,7 +156,6 @@ pub fn validate(
     }
     if webhooks.initial_backoff_ms == 0 || webhooks.max_backoff_ms < webhooks.initial_backoff_ms {
         return Err(out_of_range(
-            path,
             "webhooks.initial_backoff_ms",
             webhooks.initial_backoff_ms,
             "at least 1 ms and at most webhooks.max_backoff_ms",
@@ -182,7 +163,6 @@ pub fn validate(
     }
     if !(100..=600_000).contains(&webhooks.timeout_ms) {
         return Err(out_of_range(
-            path,
             "webhooks.timeout_ms",
             webhooks.timeout_ms,
             "100 ms to 10 minutes",

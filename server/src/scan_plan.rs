@@ -14,7 +14,7 @@
 use std::path::{Path, PathBuf};
 
 use mend_geometry::kinematics::TableKinematics;
-use mend_geometry::math::{Isometry3, Matrix4, Vector3};
+use mend_geometry::math::{Isometry3, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// One raw view.
@@ -76,42 +76,9 @@ pub enum ScanPlanError {
     Invalid { path: String, reason: String },
 }
 
-/// How far a rotation may be from orthonormal and still be taken as rigid.
-const RIGID_TOLERANCE: f64 = 1e-6;
-
-/// The rigid transform in a row-major 4×4, or why it is not one.
-pub fn isometry_from_rows(rows: &[[f64; 4]; 4]) -> Result<Isometry3, String> {
-    if rows.iter().flatten().any(|v| !v.is_finite()) {
-        return Err("the matrix has a non-finite entry".into());
-    }
-    let m = Matrix4::from_fn(|r, c| rows[r][c]);
-    let last = m.row(3);
-    if (last - nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0)).amax() > RIGID_TOLERANCE {
-        return Err(format!(
-            "the last row is {:?}; a rigid transform's is [0, 0, 0, 1]",
-            rows[3]
-        ));
-    }
-    let r: nalgebra::Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
-    let err = (r.transpose() * r - nalgebra::Matrix3::identity()).amax();
-    if err > RIGID_TOLERANCE || r.determinant() < 0.0 {
-        return Err(format!(
-            "the rotation part is not orthonormal with determinant +1 (off by {err:.2e}); \
-             re-run the scanner calibration"
-        ));
-    }
-    let rotation = nalgebra::UnitQuaternion::from_rotation_matrix(
-        &nalgebra::Rotation3::from_matrix_unchecked(r),
-    );
-    let t = Vector3::new(rows[0][3], rows[1][3], rows[2][3]);
-    Ok(Isometry3::from_parts(t.into(), rotation))
-}
-
-/// A row-major 4×4 of a rigid transform.
-pub fn rows_from_isometry(iso: &Isometry3) -> [[f64; 4]; 4] {
-    let m = iso.to_homogeneous();
-    std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
-}
+// The row-major 4×4 form of a rigid transform is shared with the stored
+// calibrations, which the cell crate reads.
+pub use mend_cell::calibration::{isometry_from_rows, rows_from_isometry};
 
 impl ScanPlan {
     pub fn new(

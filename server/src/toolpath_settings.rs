@@ -5,19 +5,3 @@
 //! unit-suffixed names and serde.
 
 pub use mend_geometry::toolpath::{PostConfig as PostSettings, ToolpathConfig as ToolpathSettings};
-
-use crate::config::Settings;
-
-/// The full configuration the planner takes: `[toolpath]`, the `[post]`
-/// table, the `[table]` calibration and the job's name for the comments.
-pub fn toolpath_config(settings: &Settings, job: &str) -> mend_geometry::toolpath::ToolpathConfig {
-    let mut cfg = settings.toolpath.clone();
-    cfg.post = settings.post.clone();
-    cfg.table = settings.table.kinematics();
-    cfg.job = job.to_owned();
-    // One source for the gas times: the programs dwell what the cell's
-    // interlock enforces ([torch]), so the cell never refuses its own arc.
-    cfg.deposit.preflow_s = settings.torch.pre_flow_s;
-    cfg.deposit.postflow_s = settings.torch.post_flow_s;
-    cfg
-}

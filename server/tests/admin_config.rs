@@ -6,7 +6,7 @@ mod common;
 use std::sync::Arc;
 
 use common::{settings, spawn_app_with_executor};
-use mendcell::jobs::ScriptedExecutor;
+use mendcell::runner::scripted::ScriptedExecutor;
 use serde_json::Value;
 
 async fn post_toml(app: &common::TestApp, token: &str, body: &str) -> (u16, Value) {

@@ -10,10 +10,10 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use mend_cell::scanner::sim::{SimShim, SimShimState};
 use mend_geometry::kinematics::TableKinematics;
 use mend_geometry::math::{Isometry3, Point3, Vector3};
 use mendcell::auth::{new_secret, Role};
-use mendcell::hardware::scanner::sim::{SimShim, SimShimState};
 use mendcell::Settings;
 
 mod common;
@@ -111,7 +111,7 @@ async fn a_stored_calibration_merges_the_real_shims_scans_and_survives_a_restart
     scanner.sim_rows = 240;
     let shim = SimShim::spawn(SimShimState::from_settings(
         &scanner,
-        mendcell::hardware::runtime::starting_scene(),
+        mend_cell::runtime::starting_scene(),
     ))
     .await
     .unwrap();
@@ -125,7 +125,7 @@ async fn a_stored_calibration_merges_the_real_shims_scans_and_survives_a_restart
     // pose, the yaw axis leaning 0.8°.
     let truth_scanner =
         Isometry3::new(Vector3::new(4.0, -2.0, 1.0), Vector3::new(0.0, 0.0, 0.0436))
-            * mendcell::hardware::runtime::starting_scene().machine_from_scanner;
+            * mend_cell::runtime::starting_scene().machine_from_scanner;
     let truth_table = TableKinematics {
         yaw_axis_direction: Vector3::new(0.0, 0.014, 1.0).normalize(),
         ..TableKinematics::default()

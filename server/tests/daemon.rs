@@ -6,7 +6,8 @@ mod common;
 use std::sync::Arc;
 
 use common::{spawn_app, spawn_app_with, TETRA_STL};
-use mendcell::jobs::{Script, ScriptedExecutor, Step};
+use mendcell::jobs::Step;
+use mendcell::runner::scripted::{Script, ScriptedExecutor};
 use serde_json::Value;
 
 fn to_states(detail: &Value) -> Vec<String> {

@@ -8,13 +8,14 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use futures_util::future::BoxFuture;
+use mend_cell::{Calibration, CellOps, ProgramKind, SimHint};
+use mend_cell::{HardwareError, ProgramReport, RawView};
 use mend_geometry::io::{self, PlyWriteOptions, StlFormat};
 use mend_geometry::synth::{
     default_scene, simulate_view, standard_case, DamageCase, DamageKind, PartKind, ScanScene,
     ScannerModel,
 };
-use mendcell::executor::{Calibration, CellExecutor, CellOps, ProgramKind, SimHint};
-use mendcell::hardware::{HardwareError, ProgramReport, RawView};
+use mendcell::executor::CellExecutor;
 use serde_json::Value;
 
 /// A cell whose scanner renders `scene`; programs "run" instantly and are recorded.

@@ -10,10 +10,11 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use futures_util::future::BoxFuture;
+use mend_cell::{AxesPosition, CellSnapshot, MotionState, MotionStatus, TorchStatus};
 use mendcell::events::CellEvent;
-use mendcell::hardware::{AxesPosition, CellSnapshot, MotionState, MotionStatus, TorchStatus};
-use mendcell::jobs::runner::{NewArtifact, StepError};
-use mendcell::jobs::{ScriptedExecutor, StepContext, StepExecutor, StepOutput};
+use mendcell::runner::scripted::ScriptedExecutor;
+use mendcell::runner::{NewArtifact, StepError};
+use mendcell::runner::{StepContext, StepExecutor, StepOutput};
 use mendcell::Settings;
 use serde_json::Value;
 
@@ -1033,7 +1034,8 @@ fn ids(list: &Value) -> Vec<i64> {
 
 #[tokio::test]
 async fn two_cells_on_one_database_never_touch_each_others_jobs() {
-    use mendcell::jobs::{Script, Step};
+    use mendcell::jobs::Step;
+    use mendcell::runner::scripted::Script;
     let dir = tempfile::tempdir().unwrap();
     let url = shared_database(dir.path(), "two_cells").await;
     let cell = |id: &'static str| {

@@ -14,14 +14,15 @@
 
 use std::path::Path;
 
+use mend_cell::events::EventSink;
+use mend_cell::runtime::CellRuntime;
+use mend_cell::{CellOps, SimHint};
 use mend_geometry::damage::deviation::{deviation, DEFAULT_IGNORE_BEYOND_MM};
 use mend_geometry::damage::NominalSurface;
 use mend_geometry::math::Isometry3;
 use mend_geometry::pipeline;
 use mend_geometry::registration::merge::{merge_views, View};
 use mend_geometry::{PointCloud, TriMesh};
-use mendcell::executor::{CellOps, SimHint};
-use mendcell::hardware::runtime::CellRuntime;
 use mendcell::Settings;
 
 /// Smaller frames than the default PhoXi (~0.9 mm sampling): enough for
@@ -65,10 +66,13 @@ async fn rescan_p95(faults: &str) -> f64 {
         Path::new("faults.toml"),
     )
     .expect("valid fault settings");
-    let (events, _) = tokio::sync::broadcast::channel(256);
-    let cell = CellRuntime::start(&settings, events, &dir.path().join("run"))
-        .await
-        .expect("the simulated cell starts");
+    let cell = CellRuntime::start(
+        &settings.cell_sections(),
+        EventSink::none(),
+        &dir.path().join("run"),
+    )
+    .await
+    .expect("the simulated cell starts");
     let mut status = cell.snapshot();
     tokio::time::timeout(
         std::time::Duration::from_secs(30),

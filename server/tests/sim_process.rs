@@ -455,9 +455,9 @@ fn demo_once_runs_the_bundled_job_to_printed() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn killing_mendcell_sim_mid_deposition_turns_the_arc_off_before_motion_stops_and_stays_latched(
 ) {
-    use mendcell::hardware::cell::ProgramKind;
-    use mendcell::hardware::runtime::CellRuntime;
-    use mendcell::hardware::{CellSnapshot, MotionState};
+    use mend_cell::cell::ProgramKind;
+    use mend_cell::runtime::CellRuntime;
+    use mend_cell::{CellSnapshot, MotionState};
 
     let dir = tempfile::tempdir().unwrap();
     let sim_config = dir.path().join("sim.toml");
@@ -467,11 +467,14 @@ async fn killing_mendcell_sim_mid_deposition_turns_the_arc_off_before_motion_sto
     let sim = spawn_sim(&sim_config, &links, "127.0.0.1:0");
     let settings = daemon_settings(&sim.snippet, &dir.path().join("data"));
     let scanner_url = settings.scanner.url.clone();
-    let (events, _) = tokio::sync::broadcast::channel(1024);
     let runtime = std::sync::Arc::new(
-        CellRuntime::start(&settings, events, &dir.path().join("run"))
-            .await
-            .expect("the daemon's cell starts on mendcell sim"),
+        CellRuntime::start(
+            &settings.cell_sections(),
+            mend_cell::events::EventSink::none(),
+            &dir.path().join("run"),
+        )
+        .await
+        .expect("the daemon's cell starts on mendcell sim"),
     );
     let cell = runtime.cell().clone();
     let mut snapshots = runtime.snapshot();

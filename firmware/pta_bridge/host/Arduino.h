@@ -1,5 +1,5 @@
 // Host build of the PTA bridge sketch, for the conformance test
-// (server/tests/pta_firmware.rs): the few Arduino calls the sketch uses,
+// (cell/tests/pta_firmware.rs): the few Arduino calls the sketch uses,
 // on a POSIX host. Serial is stdin/stdout; every pin write is logged on
 // stderr as "pin <n> <0|1>" or "pwm <n> <duty>" so the test can see the
 // relays. Not used by the Arduino build (it ignores this folder).

@@ -2,8 +2,8 @@
 //! simulated controller over a pty and report the sustained line rate and
 //! the lowest controller buffer fill once the first second has passed.
 //!
-//! The simulator runs `time_scale` times faster than real time (issue 7:
-//! the simulators are time-scaled for tests), chosen so that the simulated
+//! The simulator runs `time_scale` times faster than real time (the
+//! simulators are time-scaled for tests), chosen so that the simulated
 //! machine, at the program's feed and with its own physics, consumes exactly
 //! `--rate` lines per second: the streamer must keep up with that rate for
 //! the buffer never to run dry. The physics sets how fast the machine runs
@@ -22,11 +22,11 @@ use clap::{Args, Subcommand};
 use mend_geometry::gcode::{parse_program, GcodeConfig};
 
 use crate::config::Settings;
-use crate::hardware::motion::settings::{Controller, MotionSettings};
-use crate::hardware::motion::sim::SimStats;
-use crate::hardware::motion::{grbl, grbl_sim, kflop, kflop_sim, prepare, Step, StreamStats};
-use crate::hardware::transport::Endpoint;
-use crate::hardware::{ActionHandler, DeviceAction, HardwareError, Motion};
+use mend_cell::motion::settings::{Controller, MotionSettings};
+use mend_cell::motion::sim::SimStats;
+use mend_cell::motion::{grbl, grbl_sim, kflop, kflop_sim, prepare, Step, StreamStats};
+use mend_cell::transport::Endpoint;
+use mend_cell::{ActionHandler, DeviceAction, HardwareError, Motion};
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {

@@ -1,4 +1,4 @@
-//! `mendcell bench merge`: the merge benchmark of issue 3 (six full
+//! `mendcell bench merge`: the merge benchmark (six full
 //! 2064 × 1544 frames, 3.2 M points each, merged in ≤ 10 s within ≤ 2 GB).
 //!
 //! It writes the frames once (a simulated die on a fixture plate large
@@ -20,7 +20,7 @@ use mend_geometry::synth::{
 
 use crate::scan_plan::{PlanView, ScanPlan};
 
-/// Issue 3's goals for the merge.
+/// The merge's goals: six full frames in 10 s within 2 GB.
 const GOAL_SECONDS: f64 = 10.0;
 const GOAL_PEAK_MB: f64 = 2048.0;
 

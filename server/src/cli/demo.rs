@@ -1,7 +1,7 @@
 //! `mendcell demo`: the daemon and the simulated cell together, running one
 //! repair job on a bundled part (the generated die with a cavity) end to end,
 //! with the dashboard to watch it; `--once` runs the job to `printed` by
-//! itself and exits. `--offline` is the older tour without the daemon: the
+//! itself and exits. `--offline` is a tour without the daemon: the
 //! file formats, then scan to damage on simulated views.
 
 use std::io::Write;
@@ -177,7 +177,7 @@ pub struct DemoArgs {
     /// config.toml sets one other than 1, else 20.
     #[arg(long, value_name = "FACTOR")]
     pub time_scale: Option<f64>,
-    /// The older tour without the daemon: file formats, then scan to damage.
+    /// A tour without the daemon: file formats, then scan to damage.
     #[arg(long, conflicts_with = "once")]
     pub offline: bool,
 }
@@ -202,9 +202,9 @@ pub fn run(args: &DemoArgs, settings: &Settings, out: &mut dyn Write) -> anyhow:
     let mut settings = settings.clone();
     // The demo's cell is the simulated one, in this process, whatever the
     // config points at.
-    settings.motion.kind = crate::hardware::motion::settings::MotionKind::Sim;
-    settings.torch.kind = crate::hardware::torch::TorchKind::Sim;
-    settings.scanner.kind = crate::hardware::scanner::ScannerKind::Sim;
+    settings.motion.kind = mend_cell::motion::settings::MotionKind::Sim;
+    settings.torch.kind = mend_cell::torch::TorchKind::Sim;
+    settings.scanner.kind = mend_cell::scanner::ScannerKind::Sim;
     settings.server.data_dir = dir.clone();
     if let Some(bind) = &args.bind {
         settings.server.bind = bind.clone();

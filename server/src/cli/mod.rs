@@ -50,9 +50,10 @@ pub enum Command {
         files: Vec<PathBuf>,
     },
     /// Run the daemon that owns the cell: REST and WebSocket API under
-    /// /api/v1, persisted repair jobs. Stops on Ctrl-C or SIGTERM. (The
-    /// geometry and hardware steps arrive with issues #3, #4 and #7; until
-    /// then every step fails with a message that says so.)
+    /// /api/v1, the dashboard at /, persisted repair jobs (scan, align,
+    /// extract, prepare, machine, print) on the cell config.toml describes
+    /// (simulated devices by default). The cell starts latched: nothing
+    /// moves until an operator resets it. Stops on Ctrl-C or SIGTERM.
     Serve {
         /// Address and port to listen on, e.g. 0.0.0.0:8080.
         #[arg(long, value_name = "ADDR:PORT")]
@@ -69,15 +70,22 @@ pub enum Command {
     /// (scan, align, extract, prepare, approval, machine, approval, print).
     /// The operator approves on the dashboard; with --once the demo approves
     /// itself, prints the job id and its report path and exits (status 1 with
-    /// the reason if the job did not reach `printed`). --offline: the older
+    /// the reason if the job did not reach `printed`). --offline: a
     /// tour without the daemon (file formats, scan to damage).
     Demo(demo::DemoArgs),
     /// Run the repair pipeline offline on a nominal STL and a scan and write
     /// its outputs to a directory: scan_clean.ply, damage.ply (with a region
-    /// id per point) and report.json (alignment, damage regions, timings).
+    /// id per point), prepared.stl, deposit.stl, deposit_region_N.stl,
+    /// mill.nc, deposit.nc, verify.json, verify_mill.ply and report.json
+    /// (alignment, damage regions, the cut and its checks, the programs,
+    /// the digital twin's figures, timings).
     ///
-    /// Steps so far: clean, sample the nominal, align with no initial guess,
-    /// extract the damage (issue #3); strategy and toolpaths come next.
+    /// Steps: clean, sample the nominal, align with no initial guess,
+    /// extract the damage, plan the cut, make the programs and prove them
+    /// on the twin: the same pipeline as the daemon's job. A plan that
+    /// fails its own checks (reach, shadowing, undercuts, volume balance)
+    /// writes no program and exits 1 with the reason; programs the twin
+    /// refuses are written for inspection and the refusal printed.
     Repair {
         /// Nominal CAD model (STL, mm).
         #[arg(long, value_name = "PART.stl")]
@@ -138,7 +146,7 @@ pub enum Command {
         command: bench::BenchCommand,
     },
     /// Plan, post and verify the milling and deposition programs for
-    /// prepared/deposit volumes (issue 5): writes mill.nc, deposit.nc,
+    /// prepared/deposit volumes: writes mill.nc, deposit.nc,
     /// verify.json, verify_mill.ply and toolpath_report.json (the
     /// report.json fragment). Exit status 1 when an input is bad
     /// or the digital twin refuses the programs.

@@ -8,15 +8,14 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use mend_geometry::io::{self, PlyWriteOptions};
-use mend_geometry::math::Isometry3;
 use mend_geometry::pipeline::{scan_to_damage, ScanToDamage, Stage};
 use mend_geometry::registration::merge::{MergeBuilder, Merged, View};
+use mend_geometry::repair::{self, PrepareStage, RepairError};
 use mend_geometry::strategy::{self, RepairPlan};
-use mend_geometry::TriMesh;
-use serde_json::json;
 
 use crate::config::Settings;
-use crate::scan_plan::{rows_from_isometry, ScanPlan};
+use crate::repair_report;
+use crate::scan_plan::ScanPlan;
 
 /// Reads every view of a plan and merges them into F0.
 pub fn merge_plan(plan_path: &Path, settings: &Settings, refine: bool) -> anyhow::Result<Merged> {
@@ -30,7 +29,7 @@ pub fn merge_plan(plan_path: &Path, settings: &Settings, refine: bool) -> anyhow
     let mut config = settings.merge.config();
     config.refine |= refine;
     let table = plan.table();
-    // One view in memory at a time: six full frames fit in 2 GB (issue 3).
+    // One view in memory at a time: six full frames fit in 2 GB.
     let mut builder = MergeBuilder::new(&table, &machine_from_scanner, &config);
     for v in &plan.views {
         let path = plan.view_path(plan_path, v);
@@ -130,69 +129,77 @@ pub fn run_repair(
     );
 
     let config = settings.repair_config();
-    let mut current: Option<(Stage, Instant)> = None;
+    let mut current: Option<(&'static str, Instant)> = None;
     let mut stage_times: Vec<(&'static str, f64)> = Vec::new();
-    let mut on_stage = |stage: Stage| {
+    let mut on_stage = |stage: &'static str| {
         if let Some((previous, since)) = current.replace((stage, Instant::now())) {
-            stage_times.push((previous.name(), since.elapsed().as_secs_f64() * 1e3));
+            stage_times.push((previous, since.elapsed().as_secs_f64() * 1e3));
         }
     };
-    let result = scan_to_damage(&nominal.mesh, &raw, &config, &mut on_stage);
-    if let Some((previous, since)) = current.take() {
-        stage_times.push((previous.name(), since.elapsed().as_secs_f64() * 1e3));
-    }
-    let result = result?;
-    timings.extend(stage_times);
+    let result = scan_to_damage(&nominal.mesh, &raw, &config, &mut |s: Stage| {
+        on_stage(s.name())
+    })?;
 
-    // The cut, the prepared part and the deposit, in F0 (thesis §3.6–3.8).
-    let t = Instant::now();
-    let machine_from_nominal = result.alignment.machine_from_nominal;
-    let nominal_in_machine = TriMesh {
-        vertices: nominal
-            .mesh
-            .vertices
-            .iter()
-            .map(|p| machine_from_nominal * p)
-            .collect(),
-        triangles: nominal.mesh.triangles.clone(),
-    };
+    // The cut, its checks, the programs and their proof (thesis §3.6–3.8),
+    // as the daemon's prepare step makes them: a plan that fails its own
+    // checks is refused before any program exists; offline, a twin that
+    // refuses the programs is reported, not fatal, so they can be inspected.
+    let nominal_in_machine =
+        repair::nominal_in_machine(&nominal.mesh, &result.alignment.machine_from_nominal);
     let regions = strategy::regions_from_damage(&result.clean_scan, &result.damage);
-    let plan = strategy::plan(
+    let prepared = repair::prepare(
         &nominal_in_machine,
         &regions,
-        &settings.strategy.config(&settings.table),
-    )
-    .with_context(|| format!("repair strategy for {}", nominal_path.display()))?;
-    timings.insert("strategy", t.elapsed().as_secs_f64() * 1e3);
-
-    // Toolpaths and their proof on the cleaned scan (issue 5), as the
-    // daemon's prepare step makes them; offline, a refusal is reported,
-    // not fatal, so the programs can be inspected.
-    let t = Instant::now();
-    let toolpath_regions = super::toolpath::toolpath_regions(&plan);
-    let toolpaths = mend_geometry::toolpath::plan_and_verify(
-        &plan.prepared,
-        &toolpath_regions,
         &result.clean_scan,
-        &crate::toolpath_settings::toolpath_config(settings, "offline"),
-    )
-    .with_context(|| format!("toolpaths for {}", nominal_path.display()))?;
-    timings.insert("toolpaths", t.elapsed().as_secs_f64() * 1e3);
-
-    let t = Instant::now();
+        &settings.strategy.config(&settings.table),
+        &settings.toolpath_config("offline"),
+        &mut |s: PrepareStage| on_stage(s.name()),
+    );
+    on_stage("write");
     write_outputs(dir, &result)?;
-    write_plan(dir, &plan)?;
-    super::toolpath::write_outputs(dir, &toolpaths)?;
-    timings.insert("write", t.elapsed().as_secs_f64() * 1e3);
+    let report_path = dir.join("report.json");
+    let write_report = |report: &serde_json::Value| -> anyhow::Result<()> {
+        std::fs::write(&report_path, serde_json::to_vec_pretty(report)?)
+            .with_context(|| format!("cannot write {}", report_path.display()))
+    };
+    let prepared = match prepared {
+        Ok(p) => p,
+        Err(RepairError::PlanRefused { reason, plan }) => {
+            write_plan(dir, &plan)?;
+            if let Some((previous, since)) = current.take() {
+                stage_times.push((previous, since.elapsed().as_secs_f64() * 1e3));
+            }
+            timings.extend(stage_times);
+            timings.insert("total", total.elapsed().as_secs_f64() * 1e3);
+            let mut report = repair_report::report_json(&result, &timings);
+            repair_report::add_plan(&mut report, &plan);
+            write_report(&report)?;
+            bail!(
+                "{}: the repair plan fails its checks, so no program was made: {reason}; see {} (strategy.checks)",
+                nominal_path.display(),
+                report_path.display()
+            );
+        }
+        Err(e) => {
+            return Err(
+                anyhow::Error::new(e).context(format!("repair of {}", nominal_path.display()))
+            )
+        }
+    };
+    let (plan, toolpaths) = (&prepared.plan, &prepared.toolpaths);
+    write_plan(dir, plan)?;
+    super::toolpath::write_outputs(dir, toolpaths)?;
+    if let Some((previous, since)) = current.take() {
+        stage_times.push((previous, since.elapsed().as_secs_f64() * 1e3));
+    }
+    timings.extend(stage_times);
     timings.insert("total", total.elapsed().as_secs_f64() * 1e3);
-    let mut report = report_json(&result, &timings);
-    add_plan(&mut report, &plan);
-    let fragment = super::toolpath::report_json(&toolpaths);
+    let mut report = repair_report::report_json(&result, &timings);
+    repair_report::add_plan(&mut report, plan);
+    let fragment = repair_report::toolpath_json(toolpaths);
     report["toolpaths"] = fragment["toolpaths"].clone();
     report["verification"] = fragment["verification"].clone();
-    let report_path = dir.join("report.json");
-    std::fs::write(&report_path, serde_json::to_vec_pretty(&report)?)
-        .with_context(|| format!("cannot write {}", report_path.display()))?;
+    write_report(&report)?;
 
     let a = &result.alignment;
     super::out_line(
@@ -230,7 +237,7 @@ pub fn run_repair(
             v.deposit_mm3,
             v.prepared_mm3,
             v.nominal_mm3,
-            if plan.checks.all_ok { "pass" } else { "FAIL (see report.json strategy.checks)" }
+            "pass"
         ),
     );
     super::out_line(out, &format!("wrote {}", report_path.display()));
@@ -257,48 +264,6 @@ fn write_plan(dir: &Path, plan: &RepairPlan) -> anyhow::Result<()> {
         )?;
     }
     Ok(())
-}
-
-/// One cut as report.json shows it.
-fn cut_json(r: &strategy::RegionPlan) -> serde_json::Value {
-    json!({
-        "id": r.id,
-        "merged_ids": r.merged_ids,
-        "table": {"a_deg": r.a_deg, "b_deg": r.b_deg},
-        "access_axis": [r.access_axis.x, r.access_axis.y, r.access_axis.z],
-        "removed_mm3": r.removed_mm3,
-        "checks": r.checks,
-        "candidates": r.candidates,
-    })
-}
-
-/// Adds `volumes`, `strategy` and each damage region's cut to report.json.
-pub fn add_plan(report: &mut serde_json::Value, plan: &RepairPlan) {
-    report["volumes"] = json!(plan.volumes);
-    report["strategy"] = json!({
-        "cut": plan.cut,
-        "checks": plan.checks,
-        "nominal_repairs": plan.nominal_repairs,
-        "regions": plan.regions.iter().map(cut_json).collect::<Vec<_>>(),
-    });
-    if let Some(regions) = report["damage"]["regions"].as_array_mut() {
-        for entry in regions {
-            let Some(id) = entry["id"].as_u64() else {
-                continue;
-            };
-            if let Some(cut) = plan
-                .regions
-                .iter()
-                .find(|r| r.merged_ids.iter().any(|&m| u64::from(m) == id))
-            {
-                let c = cut_json(cut);
-                for key in ["table", "access_axis", "removed_mm3", "checks"] {
-                    entry[key] = c[key].clone();
-                }
-                entry["cut_id"] = json!(cut.id);
-            }
-        }
-    }
 }
 
 fn write_outputs(dir: &Path, result: &ScanToDamage) -> anyhow::Result<()> {
@@ -328,61 +293,6 @@ fn write_outputs(dir: &Path, result: &ScanToDamage) -> anyhow::Result<()> {
         &damage_options,
     )?;
     Ok(())
-}
-
-fn rows(iso: &Isometry3) -> serde_json::Value {
-    json!(rows_from_isometry(iso))
-}
-
-/// report.json; keys are stable (later steps add to them).
-pub fn report_json(
-    result: &ScanToDamage,
-    timings: &BTreeMap<&'static str, f64>,
-) -> serde_json::Value {
-    let a = &result.alignment;
-    let regions: Vec<serde_json::Value> = result
-        .damage
-        .regions
-        .iter()
-        .map(|r| {
-            json!({
-                "id": r.id,
-                "points": r.scan_points.len(),
-                "gap_fill_points": r.nominal_points.len(),
-                "volume_mm3": r.volume_mm3,
-                "area_mm2": r.area_mm2,
-                "max_depth_mm": r.max_depth_mm,
-                "bbox_mm": [[r.bbox.min.x, r.bbox.min.y, r.bbox.min.z], [r.bbox.max.x, r.bbox.max.y, r.bbox.max.z]],
-                "mean_nominal_normal": [r.mean_nominal_normal.x, r.mean_nominal_normal.y, r.mean_nominal_normal.z],
-            })
-        })
-        .collect();
-    let c = &result.clean_stats;
-    json!({
-        "machine_from_nominal": rows(&a.machine_from_nominal),
-        "alignment": {
-            "rms_mm": a.rms_mm,
-            "inlier_fraction": a.inlier_fraction,
-            "iterations": a.iterations,
-            "converged": a.converged,
-            "hypotheses": result.first_alignment.hypotheses,
-            "first_pass_rms_mm": result.first_alignment.rms_mm,
-            // Signed point-to-plane residuals of the final ICP (mm), binned.
-            "residuals": a.residuals,
-        },
-        "clean": {
-            "input_points": c.input, "after_crop": c.after_crop, "after_colour": c.after_colour,
-            "after_outliers": c.after_outliers, "points": c.kept, "spacing_mm": result.scan_spacing_mm,
-        },
-        "nominal_samples": result.nominal_samples.len(),
-        "damage": {
-            "points": result.damage.damaged_count(),
-            "scan_density_per_mm2": result.damage.scan_density_per_mm2,
-            "damage_density_per_mm2": result.damage.damage_density_per_mm2,
-            "regions": regions,
-        },
-        "timings_ms": timings,
-    })
 }
 
 /// Arguments of `repair` after clap: exactly one scan source.

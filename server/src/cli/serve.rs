@@ -10,8 +10,8 @@ use crate::app::{shutdown_signal, Application};
 use crate::auth::{hash_password, new_secret, Role};
 use crate::config::Settings;
 use crate::executor::CellExecutor;
-use crate::hardware::runtime::CellRuntime;
 use crate::store::Store;
+use mend_cell::runtime::CellRuntime;
 
 fn apply_overrides(settings: &mut Settings, bind: Option<String>, data_dir: Option<PathBuf>) {
     if let Some(bind) = bind {
@@ -54,9 +54,15 @@ pub async fn start_daemon(settings: Settings) -> anyhow::Result<Application> {
     let (events, _) = tokio::sync::broadcast::channel(crate::app::EVENT_CAPACITY);
     let run_dir = settings.server.data_dir.join("run");
     let cell = Arc::new(
-        CellRuntime::start(&settings, events.clone(), &run_dir)
-            .await
-            .context("cannot start the cell's devices; check [motion], [torch], [scanner] in config.toml")?,
+        CellRuntime::start(
+            &settings.cell_sections(),
+            crate::events::cell_sink(&events),
+            &run_dir,
+        )
+        .await
+        .context(
+            "cannot start the cell's devices; check [motion], [torch], [scanner] in config.toml",
+        )?,
     );
     let executor = Arc::new(CellExecutor::new(Arc::new(settings.clone()), cell.clone()));
     let app = Application::build_with_cell(settings, executor, events, Some(cell.clone()))
@@ -65,7 +71,8 @@ pub async fn start_daemon(settings: Settings) -> anyhow::Result<Application> {
     // The newest stored calibration merges every scan from now on.
     match app.runner().store().latest_calibration().await {
         Ok(Some(record)) if !cell.simulated_calibration() => {
-            let calibration = crate::hardware::calibration::from_record(&record)
+            let calibration = record
+                .calibration()
                 .map_err(anyhow::Error::msg)
                 .context("the newest stored calibration is unreadable; POST a new one to /api/v1/cell/calibration")?;
             cell.use_calibration(calibration)

@@ -1,4 +1,4 @@
-//! `mendcell sim`: the simulated cell as its own process (issue #7), so the
+//! `mendcell sim`: the simulated cell as its own process, so the
 //! daemon can be pointed at it exactly as at hardware.
 //!
 //! - the motion controller: the KFLOP (or grbl) simulator on a pty, linked
@@ -26,12 +26,13 @@ use anyhow::Context;
 use clap::Args;
 
 use crate::config::Settings;
-use crate::hardware::motion::settings::{Controller, MotionKind};
-use crate::hardware::motion::{grbl_sim, kflop_sim, SimController};
-use crate::hardware::runtime::{starting_scene, LocalWorld};
-use crate::hardware::scanner::sim::{world_router, SimShim, SimShimState, SimTable};
-use crate::hardware::torch::sim::BridgeSim;
-use crate::hardware::transport::SimPty;
+use mend_cell::motion::settings::Controller;
+use mend_cell::motion::{grbl_sim, kflop_sim, SimController};
+use mend_cell::runtime::starting_scene;
+use mend_cell::scanner::sim::{world_router, SimShim, SimShimState, SimTable};
+use mend_cell::torch::sim::BridgeSim;
+use mend_cell::transport::SimPty;
+use mend_cell::world::LocalWorld;
 
 /// `mendcell sim` arguments.
 #[derive(Debug, Args)]
@@ -130,11 +131,7 @@ pub async fn start(settings: &Settings, args: &SimArgs, dir: &Path) -> anyhow::R
 
     // The protocol follows the config: a config already pointed at this
     // simulator (kind = "kflop" / "grbl") gets the controller it names.
-    let controller = match settings.motion.kind {
-        MotionKind::Kflop => Controller::Kflop,
-        MotionKind::Grbl => Controller::Grbl,
-        MotionKind::Sim => settings.motion.sim_protocol,
-    };
+    let controller = settings.motion.protocol();
     let motion_link = dir.join(match controller {
         Controller::Kflop => "kflop",
         Controller::Grbl => "grbl",
@@ -280,6 +277,7 @@ pub fn run(settings: &Settings, args: &SimArgs, out: &mut dyn Write) -> anyhow::
 #[cfg(test)]
 mod tests {
     use super::*;
+    use mend_cell::motion::settings::MotionKind;
 
     #[test]
     fn the_snippet_points_a_daemon_at_the_simulator() {
@@ -294,15 +292,9 @@ mod tests {
             .expect("the snippet is a valid config");
         assert_eq!(settings.motion.kind, MotionKind::Kflop);
         assert_eq!(settings.motion.device, "/run/sim dir/kflop");
-        assert_eq!(
-            settings.torch.kind,
-            crate::hardware::torch::TorchKind::Bridge
-        );
+        assert_eq!(settings.torch.kind, mend_cell::torch::TorchKind::Bridge);
         assert_eq!(settings.torch.device, "/run/sim dir/pta_bridge");
-        assert_eq!(
-            settings.scanner.kind,
-            crate::hardware::scanner::ScannerKind::Http
-        );
+        assert_eq!(settings.scanner.kind, mend_cell::scanner::ScannerKind::Http);
         assert_eq!(settings.scanner.url, "http://127.0.0.1:41234");
         assert!(settings.scanner.sim_world);
     }

@@ -1,5 +1,5 @@
 //! `mendcell toolpath`: plan, post and verify the milling and deposition
-//! programs offline from the strategy step's volumes (issue 5), with the same
+//! programs offline from the strategy step's volumes, with the same
 //! code the daemon and `mendcell repair` run. Writes mill.nc, deposit.nc,
 //! verify.json, verify_mill.ply and toolpath_report.json.
 
@@ -15,7 +15,7 @@ use mend_geometry::toolpath::{plan_and_verify, ToolpathOutput, ToolpathRegion};
 use mend_geometry::{PointCloud, TriMesh};
 
 use crate::config::Settings;
-use crate::toolpath_settings::toolpath_config;
+use crate::repair_report::{toolpath_json, verify_json};
 
 #[derive(Debug, Args)]
 pub struct ToolpathArgs {
@@ -141,7 +141,7 @@ pub fn run(args: &ToolpathArgs, settings: &Settings, out: &mut dyn Write) -> any
         let stock: PointCloud = mend_geometry::io::read_point_cloud_file(stock)?;
         (prepared, regions, stock)
     };
-    let cfg = toolpath_config(settings, &args.job);
+    let cfg = settings.toolpath_config(&args.job);
     let result = plan_and_verify(&prepared, &regions, &stock, &cfg)?;
     write_outputs(&args.out, &result)?;
     let v = &result.verify;
@@ -181,7 +181,7 @@ pub fn run(args: &ToolpathArgs, settings: &Settings, out: &mut dyn Write) -> any
     Ok(())
 }
 
-/// mill.nc, deposit.nc, verify.json, toolpath_report.json ([`report_json`])
+/// mill.nc, deposit.nc, verify.json, toolpath_report.json ([`toolpath_json`])
 /// and verify_mill.ply (deviation per point
 /// in µm as the int property `deviation_um`).
 pub fn write_outputs(dir: &Path, result: &ToolpathOutput) -> anyhow::Result<()> {
@@ -197,7 +197,7 @@ pub fn write_outputs(dir: &Path, result: &ToolpathOutput) -> anyhow::Result<()> 
     )?;
     write(
         "toolpath_report.json",
-        &(serde_json::to_string_pretty(&report_json(result))? + "\n"),
+        &(serde_json::to_string_pretty(&toolpath_json(result))? + "\n"),
     )?;
     let deviation: Vec<i32> = result
         .verify_deviation_mm
@@ -216,56 +216,4 @@ pub fn write_outputs(dir: &Path, result: &ToolpathOutput) -> anyhow::Result<()> 
         &options,
     )?;
     Ok(())
-}
-
-/// The report.json fragment of issue 5 for `mendcell repair` and the
-/// daemon: `{"toolpaths": {"mill": {"file", "moves", "length_mm",
-/// "est_time_s"}, "deposit": {...}}, "verification": verify.json}`.
-pub fn report_json(result: &ToolpathOutput) -> serde_json::Value {
-    let program = |file: &str, s: &mend_geometry::toolpath::ProgramSummary| {
-        serde_json::json!({
-            "file": file,
-            "moves": s.moves,
-            "length_mm": s.length_mm,
-            "est_time_s": s.est_time_s,
-        })
-    };
-    serde_json::json!({
-        "toolpaths": {
-            "mill": program("mill.nc", &result.mill),
-            "deposit": program("deposit.nc", &result.deposit),
-        },
-        "verification": verify_json(&result.verify),
-    })
-}
-
-/// verify.json: the twin's figures, plus `"pass"` and the `"failures"`
-/// against the issue's bars (empty when it passed), so a reader needs no
-/// copy of the bars.
-pub fn verify_json(verify: &mend_geometry::toolpath::VerifyReport) -> serde_json::Value {
-    let failures = verify.failures();
-    let mut value = serde_json::to_value(verify).unwrap_or(serde_json::Value::Null);
-    if let Some(map) = value.as_object_mut() {
-        map.insert("pass".into(), failures.is_empty().into());
-        map.insert("failures".into(), failures.into());
-    }
-    value
-}
-
-/// The toolpath regions of a repair plan: each cut's table pose, access
-/// axis and deposit volume (what `mendcell repair` and the daemon's prepare
-/// step hand to `plan_and_verify`).
-pub fn toolpath_regions(
-    plan: &mend_geometry::strategy::RepairPlan,
-) -> Vec<mend_geometry::toolpath::ToolpathRegion> {
-    plan.regions
-        .iter()
-        .map(|r| mend_geometry::toolpath::ToolpathRegion {
-            id: r.id,
-            a_deg: r.a_deg,
-            b_deg: r.b_deg,
-            access_axis: r.access_axis,
-            deposit: r.deposit.clone(),
-        })
-        .collect()
 }

@@ -257,7 +257,7 @@ pub fn job_settings(settings: &Settings, parameters: &Value) -> Result<Settings,
             .config(&s.table)
             .cut_shape()
             .map_err(|e| refused(&e))?;
-        crate::toolpath_settings::toolpath_config(&s, "check")
+        s.toolpath_config("check")
             .validate()
             .map_err(|e| refused(&e))?;
     }

@@ -14,67 +14,16 @@ use mend_geometry::io::{self, PlyWriteOptions, StlFormat};
 use mend_geometry::pipeline::{self, ScanToDamage, Stage};
 use mend_geometry::registration::merge::{merge_views, View};
 use mend_geometry::registration::Alignment;
+use mend_geometry::repair::{self, PrepareStage, RepairError};
 use mend_geometry::TriMesh;
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 use serde_json::json;
 
-use super::{CellOps, ProgramKind, SimHint};
 use crate::config::Settings;
-use crate::jobs::runner::{spawn_blocking_in_span, NewArtifact, StepContext, StepOutput};
+use crate::runner::{spawn_blocking_in_span, NewArtifact, StepContext, StepOutput};
 use crate::scan_plan::{isometry_from_rows, rows_from_isometry, PlanView, ScanPlan};
 use crate::store::ArtifactRecord;
-
-/// `[job]`: how the daemon runs a repair job on the cell.
-#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct JobSettings {
-    /// Table angles (a yaw, b pitch; degrees) of the views every scan takes.
-    pub scan_views_deg: Vec<[f64; 2]>,
-    /// Re-scan after milling vs the prepared part: largest allowed p95 of
-    /// |deviation| (mm). The thesis measured 0.2–0.3 mm on its cell.
-    pub machined_p95_tolerance_mm: f64,
-    /// Re-scan after deposition vs the nominal: largest allowed p95 (mm).
-    pub printed_p95_tolerance_mm: f64,
-    /// A re-scan out of tolerance fails the step (true) or is only reported.
-    pub fail_out_of_tolerance: bool,
-}
-
-impl Default for JobSettings {
-    fn default() -> Self {
-        JobSettings {
-            scan_views_deg: (0..6).map(|i| [60.0 * i as f64, -20.0]).collect(),
-            machined_p95_tolerance_mm: 0.3,
-            printed_p95_tolerance_mm: 0.5,
-            fail_out_of_tolerance: true,
-        }
-    }
-}
-
-impl JobSettings {
-    pub fn validate(&self) -> Result<(), String> {
-        if self.scan_views_deg.is_empty() {
-            return Err("job.scan_views_deg is empty; list at least one [a, b] view".into());
-        }
-        for [a, b] in &self.scan_views_deg {
-            if !a.is_finite() || !b.is_finite() || b.abs() > 90.0 {
-                return Err(format!(
-                    "job.scan_views_deg has view [{a}, {b}]; pitch b must be within -90..90 degrees"
-                ));
-            }
-        }
-        for (key, v) in [
-            ("machined_p95_tolerance_mm", self.machined_p95_tolerance_mm),
-            ("printed_p95_tolerance_mm", self.printed_p95_tolerance_mm),
-        ] {
-            if !(v > 0.0 && v.is_finite()) {
-                return Err(format!(
-                    "job.{key} must be a positive number of mm, not {v}"
-                ));
-            }
-        }
-        Ok(())
-    }
-}
+use mend_cell::{CellOps, ProgramKind, SimHint};
 
 /// The newest artifact of `kind`.
 fn latest<'a>(ctx: &'a StepContext, kind: &str) -> anyhow::Result<&'a ArtifactRecord> {
@@ -391,7 +340,7 @@ pub async fn extract(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
     if let Some(ms) = summary["elapsed_ms"].as_f64() {
         timings.insert("align", ms);
     }
-    let report = crate::cli::repair::report_json(&result, &timings);
+    let report = crate::repair_report::report_json(&result, &timings);
     // What the strategy needs of each region: its points (as indices into
     // the stored clean scan) and the nominal's mean outward normal over it.
     let regions: Vec<serde_json::Value> = result
@@ -442,20 +391,6 @@ struct StoredRegions {
     regions: Vec<StoredRegion>,
 }
 
-fn nominal_in_machine(
-    nominal: &TriMesh,
-    machine_from_nominal: &mend_geometry::math::Isometry3,
-) -> TriMesh {
-    TriMesh {
-        vertices: nominal
-            .vertices
-            .iter()
-            .map(|p| machine_from_nominal * p)
-            .collect(),
-        triangles: nominal.triangles.clone(),
-    }
-}
-
 /// `prepare`: the cut, the prepared part and the deposit volume (thesis
 /// §3.6–3.8), then both programs, proved on the digital twin.
 pub async fn prepare(ctx: &StepContext, settings: &Settings) -> anyhow::Result<StepOutput> {
@@ -475,13 +410,10 @@ pub async fn prepare(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
         anyhow!("the job's parameters cannot be used: {e}; abort this job and create it again with valid parameters")
     })?;
     let config = settings.strategy.config(&settings.table);
-    let toolpath_config =
-        crate::toolpath_settings::toolpath_config(settings, &format!("job-{}", ctx.job_id));
+    let toolpath_config = settings.toolpath_config(&format!("job-{}", ctx.job_id));
     let progress = ctx.clone();
     let made = spawn_blocking_in_span(move || -> anyhow::Result<(Vec<NewArtifact>, serde_json::Value)> {
-        progress.progress("strategy", 0.1);
-        let started = Instant::now();
-        let nominal_f0 = nominal_in_machine(&nominal, &machine_from_nominal);
+        let nominal_f0 = repair::nominal_in_machine(&nominal, &machine_from_nominal);
         let regions: Vec<mend_geometry::strategy::RegionInput> = stored
             .regions
             .iter()
@@ -495,9 +427,42 @@ pub async fn prepare(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
                 mean_outward_normal: mend_geometry::math::Vector3::from(r.mean_outward_normal),
             })
             .collect();
-        let plan = mend_geometry::strategy::plan(&nominal_f0, &regions, &config)?;
-        let strategy_ms = started.elapsed().as_secs_f64() * 1e3;
-        crate::cli::repair::add_plan(&mut report, &plan);
+        let mut timing: Option<(PrepareStage, Instant)> = None;
+        let mut stage_ms: BTreeMap<&'static str, f64> = BTreeMap::new();
+        let mut on_stage = |stage: PrepareStage| {
+            progress.progress(
+                stage.name(),
+                match stage {
+                    PrepareStage::Strategy => 0.1,
+                    PrepareStage::Toolpaths => 0.5,
+                },
+            );
+            if let Some((previous, since)) = timing.replace((stage, Instant::now())) {
+                stage_ms.insert(previous.name(), since.elapsed().as_secs_f64() * 1e3);
+            }
+        };
+        // The same pipeline as `mendcell repair`: a plan that fails its
+        // own checks is refused before any program exists.
+        let prepared = repair::prepare(
+            &nominal_f0,
+            &regions,
+            &clean_scan,
+            &config,
+            &toolpath_config,
+            &mut on_stage,
+        );
+        if let Some((previous, since)) = timing.take() {
+            stage_ms.insert(previous.name(), since.elapsed().as_secs_f64() * 1e3);
+        }
+        let repair::Prepared { plan, toolpaths } = match prepared {
+            Ok(p) => p,
+            Err(RepairError::PlanRefused { reason, .. }) => bail!(
+                "the repair plan fails its checks, so no program was made: {reason}; \
+                 abort this job, or change [strategy] or the job's parameters and create it again"
+            ),
+            Err(e) => return Err(e.into()),
+        };
+        crate::repair_report::add_plan(&mut report, &plan);
         let mut artifacts = vec![
             artifact("prepared", "prepared.stl", stl_bytes(&plan.prepared, "prepared.stl")?),
             artifact("deposit", "deposit.stl", stl_bytes(&plan.deposit, "deposit.stl")?),
@@ -506,16 +471,6 @@ pub async fn prepare(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
             let name = format!("deposit_region_{}.stl", r.id);
             artifacts.push(artifact("deposit_region", &name, stl_bytes(&r.deposit, &name)?));
         }
-        progress.progress("toolpaths", 0.5);
-        let started = Instant::now();
-        let regions = crate::cli::toolpath::toolpath_regions(&plan);
-        let toolpaths = mend_geometry::toolpath::plan_and_verify(
-            &plan.prepared,
-            &regions,
-            &clean_scan,
-            &toolpath_config,
-        )?;
-        let toolpath_ms = started.elapsed().as_secs_f64() * 1e3;
         // The twin proves the programs before anything moves: a program it
         // refuses never reaches the cell.
         let failures = toolpaths.verify.failures();
@@ -525,7 +480,7 @@ pub async fn prepare(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
                 failures.join("; ")
             );
         }
-        let fragment = crate::cli::toolpath::report_json(&toolpaths);
+        let fragment = crate::repair_report::toolpath_json(&toolpaths);
         report["toolpaths"] = fragment["toolpaths"].clone();
         report["verification"] = fragment["verification"].clone();
         artifacts.push(artifact("mill_program", "mill.nc", toolpaths.mill_nc.clone().into_bytes()));
@@ -534,7 +489,7 @@ pub async fn prepare(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
             "deposit.nc",
             toolpaths.deposit_nc.clone().into_bytes(),
         ));
-        artifacts.push(json_artifact("verify", "verify.json", &crate::cli::toolpath::verify_json(&toolpaths.verify))?);
+        artifacts.push(json_artifact("verify", "verify.json", &crate::repair_report::verify_json(&toolpaths.verify))?);
         let deviation: Vec<i32> = toolpaths
             .verify_deviation_mm
             .iter()
@@ -549,8 +504,9 @@ pub async fn prepare(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
                 vec![("deviation_um".into(), deviation)],
             )?,
         ));
-        report["timings_ms"]["strategy"] = json!(strategy_ms);
-        report["timings_ms"]["toolpaths"] = json!(toolpath_ms);
+        for (stage, ms) in stage_ms {
+            report["timings_ms"][stage] = json!(ms);
+        }
         Ok((artifacts, report))
     })
     .await

@@ -1,5 +1,5 @@
 //! `/api/v1/cell/calibration`: the calibration routines of the thesis
-//! §3.2.2 (see `crate::hardware::calibration`). GET shows the calibration
+//! §3.2.2 (see `mend_cell::calibration`). GET shows the calibration
 //! in use; POST computes one from measurements, stores it under the next
 //! version and merges every later scan with it.
 
@@ -11,9 +11,9 @@ use serde::Serialize;
 
 use super::{ApiError, AppState, Caller, ErrorBody};
 use crate::auth::Role;
-use crate::executor::CellOps;
-use crate::hardware::calibration::{from_record, CalibrationMeasurements, CalibrationView};
 use crate::store::calibration::CalibrationRecord;
+use mend_cell::calibration::{CalibrationMeasurements, CalibrationView};
+use mend_cell::CellOps;
 
 /// The calibration in use, and the newest stored one.
 #[derive(Debug, Serialize, utoipa::ToSchema)]
@@ -24,9 +24,7 @@ pub struct CellCalibration {
     pub stored: Option<CalibrationRecord>,
 }
 
-fn cell(
-    state: &AppState,
-) -> Result<&std::sync::Arc<crate::hardware::runtime::CellRuntime>, ApiError> {
+fn cell(state: &AppState) -> Result<&std::sync::Arc<mend_cell::runtime::CellRuntime>, ApiError> {
     state
         .cell
         .as_ref()
@@ -87,7 +85,7 @@ pub async fn post_calibration(
         .store()
         .add_calibration(&data, &caller.who)
         .await?;
-    let calibration = from_record(&record).map_err(|e| ApiError::internal(&e))?;
+    let calibration = record.calibration().map_err(|e| ApiError::internal(&e))?;
     cell.use_calibration(calibration)
         .map_err(ApiError::conflict)?;
     Ok((

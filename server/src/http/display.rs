@@ -1,4 +1,4 @@
-//! Display data for the dashboard's 3D views (issue #8): an artifact turned
+//! Display data for the dashboard's 3D views: an artifact turned
 //! into typed binary buffers a browser hands to WebGL as they are, decimated
 //! here on the server so a 150k-point scan is a few MB and no JSON array of
 //! numbers is ever parsed.
@@ -566,11 +566,10 @@ pub async fn display_artifact(
     let options = DisplayOptions { max_points, scalar };
     let tol = state.weld_tolerance_mm;
     let name = record.name.clone();
-    let body =
-        crate::jobs::runner::spawn_blocking_in_span(move || encode(&name, &bytes, tol, &options))
-            .await
-            .map_err(|e| ApiError::internal(&e))?
-            .map_err(|e| ApiError::invalid(e.to_string()))?;
+    let body = crate::runner::spawn_blocking_in_span(move || encode(&name, &bytes, tol, &options))
+        .await
+        .map_err(|e| ApiError::internal(&e))?
+        .map_err(|e| ApiError::invalid(e.to_string()))?;
     Ok((
         cache,
         [(

@@ -5,7 +5,7 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::Serialize;
 
-use crate::jobs::RunnerError;
+use crate::runner::RunnerError;
 use crate::store::StoreError;
 
 /// `{"error": {"code", "message"}}`.

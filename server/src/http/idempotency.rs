@@ -6,9 +6,7 @@
 //! that does not match.
 
 use axum::http::{HeaderMap, StatusCode};
-use axum::Json;
 
-use super::jobs::{detail, JobDetail};
 use super::{ApiError, AppState, Caller};
 use crate::events::CellEvent;
 use crate::jobs::state::ArtifactRef;
@@ -39,7 +37,8 @@ pub fn key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
     Ok(Some(text.to_owned()))
 }
 
-/// Creates the job once per (caller, key).
+/// Creates the job once per (caller, key): its id, with 201 when this
+/// request made it and 200 when an earlier one with the key did.
 pub async fn create(
     state: &AppState,
     caller: &Caller,
@@ -47,7 +46,7 @@ pub async fn create(
     name: &str,
     parameters: &serde_json::Value,
     nominal: &ArtifactRef,
-) -> Result<(StatusCode, Json<JobDetail>), ApiError> {
+) -> Result<(StatusCode, i64), ApiError> {
     let fingerprint = crate::artifacts::sha256_hex(
         format!("{name}\u{0}{parameters}\u{0}{}", nominal.sha256).as_bytes(),
     );
@@ -67,11 +66,11 @@ pub async fn create(
         Idempotent::Created(job) => {
             let id = job.id;
             runner.announce(CellEvent::JobCreated { job });
-            Ok((StatusCode::CREATED, Json(detail(state, id).await?)))
+            Ok((StatusCode::CREATED, id))
         }
         Idempotent::Replayed(id) => {
             tracing::info!(job = id, key, by = %caller.who, "job creation replayed by Idempotency-Key");
-            Ok((StatusCode::OK, Json(detail(state, id).await?)))
+            Ok((StatusCode::OK, id))
         }
     }
 }

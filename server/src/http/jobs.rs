@@ -159,8 +159,9 @@ pub async fn create_job(
         .await
         .map_err(|e| ApiError::internal(&e))?;
     if let Some(key) = idempotency_key {
-        return super::idempotency::create(&state, &caller, &key, &name, &parameters, &nominal)
-            .await;
+        let (status, id) =
+            super::idempotency::create(&state, &caller, &key, &name, &parameters, &nominal).await?;
+        return Ok((status, Json(detail(&state, id).await?)));
     }
     let (job, _) = runner
         .store()
@@ -368,7 +369,7 @@ pub struct CellStatus {
     /// or `none` when the daemon runs without a cell.
     pub hardware: String,
     /// The devices' latest status (all defaults when there is no cell).
-    pub snapshot: crate::hardware::CellSnapshot,
+    pub snapshot: mend_cell::CellSnapshot,
 }
 
 /// Cell status.
@@ -384,7 +385,7 @@ pub async fn cell_status(
             let snapshot = cell.snapshot().borrow().clone();
             (snapshot.kind.clone(), snapshot)
         }
-        None => ("none".to_owned(), crate::hardware::CellSnapshot::default()),
+        None => ("none".to_owned(), mend_cell::CellSnapshot::default()),
     };
     Ok(Json(CellStatus {
         running_jobs: state.runner.running_jobs().await,

@@ -21,7 +21,7 @@ use axum::response::{IntoResponse, Response};
 use super::{ApiError, AppState, Caller};
 use crate::auth::Role;
 use crate::events::CellEvent;
-use crate::hardware::CellSnapshot;
+use mend_cell::CellSnapshot;
 
 /// A caller allowed to read monitoring data: a client from a trusted
 /// network (`metrics.trusted_networks`) or one with a viewer token.

@@ -30,7 +30,7 @@ pub use auth::Caller;
 pub use error::{ApiError, ErrorBody};
 
 use crate::events::CellEvent;
-use crate::jobs::Runner;
+use crate::runner::Runner;
 
 /// What every handler can reach.
 #[derive(Clone)]
@@ -43,11 +43,11 @@ pub struct AppState {
     pub weld_tolerance_mm: f64,
     pub max_upload_bytes: usize,
     pub cors_origins: Arc<Vec<String>>,
-    /// MTConnect agent, metrics, webhooks (issue #9).
+    /// MTConnect agent, metrics, webhooks.
     pub plant: crate::plant::Plant,
     /// The cell's devices, when the daemon runs one (`mendcell serve` does;
     /// API tests with a scripted executor do not).
-    pub cell: Option<Arc<crate::hardware::runtime::CellRuntime>>,
+    pub cell: Option<Arc<mend_cell::runtime::CellRuntime>>,
     /// The configuration the daemon started with (file, defaults and
     /// command-line overrides), for `GET /api/v1/admin/config`.
     pub settings: Arc<crate::config::Settings>,

@@ -1,4 +1,4 @@
-//! The dashboard (issue #8): the static files of `web/`, embedded in the
+//! The dashboard: the static files of `web/`, embedded in the
 //! binary at compile time by `server/build.rs`, served without
 //! authentication (they hold no data; every API call they make is
 //! authenticated). `/` is the page, `/assets/<path>` everything it loads.

@@ -1,4 +1,4 @@
-//! SQL of the cell calibrations (issue #7; thesis §3.2.2): versioned rows,
+//! SQL of the cell calibrations (thesis §3.2.2): versioned rows,
 //! the newest of this cell in use.
 
 use sqlx::any::AnyRow;
@@ -19,6 +19,13 @@ pub struct CalibrationRecord {
     pub created_by: String,
     /// RFC 3339, UTC.
     pub created_at: String,
+}
+
+impl CalibrationRecord {
+    /// The calibration this row holds; `Err` says what is unreadable.
+    pub fn calibration(&self) -> std::result::Result<mend_cell::Calibration, String> {
+        mend_cell::calibration::from_stored(&self.version, &self.data)
+    }
 }
 
 fn calibration_from_row(r: &AnyRow) -> Result<CalibrationRecord> {

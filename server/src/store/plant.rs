@@ -1,4 +1,4 @@
-//! SQL of the plant integration (issue #9): idempotency keys, webhooks and
+//! SQL of the plant integration: idempotency keys, webhooks and
 //! their deliveries, and the job counts `/metrics` reports.
 
 use sqlx::any::AnyRow;

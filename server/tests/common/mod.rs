@@ -12,7 +12,7 @@ use std::time::Duration;
 use futures_util::{SinkExt, StreamExt};
 use mendcell::app::Application;
 use mendcell::auth::{new_secret, Role};
-use mendcell::jobs::ScriptedExecutor;
+use mendcell::runner::scripted::ScriptedExecutor;
 use mendcell::Settings;
 use serde_json::Value;
 use tokio::net::TcpStream;
@@ -92,7 +92,7 @@ pub struct TestApp {
     pub operator: String,
     pub viewer: String,
     pub executor: Arc<ScriptedExecutor>,
-    pub runner: mendcell::jobs::Runner,
+    pub runner: mendcell::runner::Runner,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     handle: Option<tokio::task::JoinHandle<()>>,
 }
@@ -118,14 +118,14 @@ pub async fn spawn_app_with(data_dir: &Path, executor: Arc<ScriptedExecutor>) ->
 /// returned `TestApp` is then an unused scripted one).
 pub async fn spawn_app_with_executor(
     settings: Settings,
-    executor: Arc<dyn mendcell::jobs::StepExecutor>,
+    executor: Arc<dyn mendcell::runner::StepExecutor>,
 ) -> TestApp {
     spawn(settings, executor, Arc::new(ScriptedExecutor::new())).await
 }
 
 async fn spawn(
     settings: Settings,
-    executor: Arc<dyn mendcell::jobs::StepExecutor>,
+    executor: Arc<dyn mendcell::runner::StepExecutor>,
     scripted: Arc<ScriptedExecutor>,
 ) -> TestApp {
     let app = Application::build(settings, executor)

@@ -11,7 +11,7 @@ use std::sync::Mutex;
 use tokio::sync::watch;
 
 use super::model::{di, DATA_ITEMS};
-use crate::hardware::{CellSnapshot, MotionState};
+use mend_cell::{CellSnapshot, MotionState};
 
 /// A condition's level (Part 3 §5.4 "Condition").
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -436,7 +436,7 @@ impl Agent {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::hardware::{AxesPosition, MotionStatus};
+    use mend_cell::{AxesPosition, MotionStatus};
 
     fn moving(x: f64, state: MotionState) -> CellSnapshot {
         CellSnapshot {
