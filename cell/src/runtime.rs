@@ -18,7 +18,6 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 use futures_util::future::BoxFuture;
-use mend_geometry::math::Isometry3;
 use mend_geometry::TriMesh;
 use tokio::sync::{mpsc, watch, Mutex};
 
@@ -473,7 +472,7 @@ impl CellOps for CellRuntime {
 /// the simulator runs in this process.
 #[cfg(feature = "sim")]
 impl CellRuntime {
-    pub fn sim_machine_from_nominal(&self) -> Option<Isometry3> {
+    pub fn sim_machine_from_nominal(&self) -> Option<mend_geometry::math::Isometry3> {
         match &self.world {
             Some(World::Local(local)) => Some(local.machine_from_nominal()),
             _ => None,
