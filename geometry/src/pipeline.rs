@@ -364,3 +364,16 @@ pub fn scan_to_damage(
         scan_spacing_mm: spacing,
     })
 }
+
+/// The nominal's rotational symmetry (for the report's `symmetry`): when it
+/// has one, an alignment's rotation is right up to it, since every
+/// equivalent pose places the same surface.
+pub fn nominal_symmetry(nominal: &TriMesh) -> Result<registration::Symmetry, PipelineError> {
+    let surface = damage::NominalSurface::new(nominal)?;
+    let samples = sample_uniform(nominal, 4000, 7);
+    Ok(registration::symmetry::detect(
+        nominal,
+        &surface,
+        &samples.points,
+    ))
+}

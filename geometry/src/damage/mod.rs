@@ -104,6 +104,30 @@ impl Default for DamageConfig {
     }
 }
 
+/// Which of the thesis's damage kinds a region looks like, from its shape
+/// against the nominal: across a convex edge it is attrition (worn round)
+/// or, deep or with the nominal surface gone over a wide stretch, a
+/// fracture; on one face it is a cavity when deep for its footprint, else
+/// abrasion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum RegionKind {
+    Attrition,
+    Abrasion,
+    Cavity,
+    Fracture,
+}
+
+impl RegionKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            RegionKind::Attrition => "attrition",
+            RegionKind::Abrasion => "abrasion",
+            RegionKind::Cavity => "cavity",
+            RegionKind::Fracture => "fracture",
+        }
+    }
+}
+
 /// One connected damage site.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DamageRegion {
@@ -121,6 +145,8 @@ pub struct DamageRegion {
     pub area_mm2: f64,
     /// Mean outward normal of the nominal over the region.
     pub mean_nominal_normal: Vector3,
+    /// The kind it looks like (see [`RegionKind`]).
+    pub kind: RegionKind,
 }
 
 /// Everything extraction found.
@@ -384,6 +410,26 @@ pub fn extract(
                     })
             })
             .collect();
+        // Across an edge when the nominal's normal over it turns by more
+        // than 25° from its mean somewhere.
+        let edge_cos = 25f64.to_radians().cos();
+        let spans_edge = members.iter().any(|&i| {
+            nearest[i]
+                .and_then(|(j, _)| nominal_normals.get(j))
+                .is_some_and(|nn| nn.dot(&mean_normal) < edge_cos)
+        });
+        let footprint_radius = (area / std::f64::consts::PI).sqrt().max(1e-6);
+        let kind = if spans_edge {
+            if max_depth >= 1.5 || nominal_points.len() * 3 > members.len() {
+                RegionKind::Fracture
+            } else {
+                RegionKind::Attrition
+            }
+        } else if max_depth / footprint_radius > 0.3 {
+            RegionKind::Cavity
+        } else {
+            RegionKind::Abrasion
+        };
         let mut all = points.clone();
         all.extend(nominal_points.iter().map(|&j| nominal_in_machine.points[j]));
         let Some(bbox) = Aabb::from_points(&all) else {
@@ -398,6 +444,7 @@ pub fn extract(
             volume_mm3: volume,
             area_mm2: area,
             mean_nominal_normal: mean_normal,
+            kind,
         });
     }
     // Density of the damaged set after gap filling: points over its area.

@@ -1,9 +1,11 @@
 //! Alignment of the nominal onto the scan with no initial guess (thesis
 //! §3.4, in-situ: the scan stays put, the result is `machine_from_nominal`).
 //!
-//! The part sits on the plate at any yaw, tilted up to ~10°, its base unseen
+//! The part sits on the plate at any yaw, tilted up to ~10°, on any of its
+//! sides (its CAD z need not be the table's), the face on the plate unseen
 //! and up to 15% of what is seen damaged. Hypotheses: every yaw step about
-//! the machine z axis (nominal base down) plus the four proper rotations that
+//! the machine z axis for each of the six rests (which CAD axis points
+//! down) plus the four proper rotations that
 //! map the nominal's principal axes onto the scan's; each is scouted by a
 //! few iterations of coarse ICP on a voxel-thinned scan, the best few
 //! distinct ones carried to the end of the coarse stage, and every one of
@@ -125,37 +127,75 @@ fn centroid(points: &[Point3]) -> Point3 {
     )
 }
 
+/// The six ways a part can rest on the plate: which of its own axes points
+/// down. With the yaw steps about the machine z axis they cover every
+/// clamping within the ICP basin of one of them (a tilt on shims up to
+/// ~10°), whatever side of the CAD frame is down.
+fn rest_rotations() -> [UnitQuaternion<f64>; 6] {
+    use std::f64::consts::{FRAC_PI_2, PI};
+    [
+        UnitQuaternion::identity(),
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), PI),
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), FRAC_PI_2),
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), -FRAC_PI_2),
+        UnitQuaternion::from_axis_angle(&Vector3::y_axis(), FRAC_PI_2),
+        UnitQuaternion::from_axis_angle(&Vector3::y_axis(), -FRAC_PI_2),
+    ]
+}
+
 /// Candidate `nominal_from_machine` poses.
 fn hypotheses(scan: &[Point3], nominal: &PointCloud, yaw_steps: usize) -> Vec<Isometry3> {
-    // The nominal's seen side: everything but the base facing the plate.
     let normals = nominal.normals.as_deref().unwrap_or(&[]);
-    let visible: Vec<Point3> = nominal
+    let scan_centre = centroid(scan);
+    let mut out = Vec::new();
+    for rest in rest_rotations() {
+        // The nominal's seen side in this rest: everything but the face
+        // towards the plate.
+        let visible: Vec<Point3> = nominal
+            .points
+            .iter()
+            .zip(normals)
+            .filter(|(_, n)| (rest * *n).z > -0.5)
+            .map(|(p, _)| *p)
+            .collect();
+        let nominal_centre = centroid(if visible.is_empty() {
+            &nominal.points
+        } else {
+            &visible
+        });
+        // machine_from_nominal = T(scan_centre) R T(-nominal_centre); we need its inverse.
+        let pose = |r: UnitQuaternion<f64>| {
+            let machine_from_nominal = Translation3::from(scan_centre.coords)
+                * r
+                * Translation3::from(-nominal_centre.coords);
+            machine_from_nominal.inverse()
+        };
+        for k in 0..yaw_steps.max(1) {
+            let yaw = std::f64::consts::TAU * k as f64 / yaw_steps.max(1) as f64;
+            out.push(pose(
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw) * rest,
+            ));
+        }
+    }
+    // The principal-axes poses centre the nominal's upright seen side, as
+    // the scan's centroid is of what was seen.
+    let upright: Vec<Point3> = nominal
         .points
         .iter()
         .zip(normals)
         .filter(|(_, n)| n.z > -0.5)
         .map(|(p, _)| *p)
         .collect();
-    let nominal_centre = centroid(if visible.is_empty() {
+    let nominal_centre = centroid(if upright.is_empty() {
         &nominal.points
     } else {
-        &visible
+        &upright
     });
-    let scan_centre = centroid(scan);
-    let mut out = Vec::new();
-    // machine_from_nominal = T(scan_centre) R T(-nominal_centre); we need its inverse.
     let pose = |r: UnitQuaternion<f64>| {
         let machine_from_nominal =
             Translation3::from(scan_centre.coords) * r * Translation3::from(-nominal_centre.coords);
         machine_from_nominal.inverse()
     };
-    for k in 0..yaw_steps.max(1) {
-        let yaw = std::f64::consts::TAU * k as f64 / yaw_steps.max(1) as f64;
-        out.push(pose(UnitQuaternion::from_axis_angle(
-            &Vector3::z_axis(),
-            yaw,
-        )));
-    }
     let (_, scan_axes) = principal_axes(scan);
     let (_, nominal_axes) = principal_axes(&nominal.points);
     for signs in [

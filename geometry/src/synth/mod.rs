@@ -6,6 +6,7 @@
 
 mod builders;
 pub mod damage;
+pub mod family;
 pub mod parts;
 pub mod scan;
 

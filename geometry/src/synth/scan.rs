@@ -353,7 +353,7 @@ impl<'a> PosedScene<'a> {
 }
 
 /// Mixes a seed with a view or row number into an independent stream seed.
-fn mix(seed: u64, k: u64) -> u64 {
+pub(crate) fn mix(seed: u64, k: u64) -> u64 {
     // splitmix64 finaliser
     let mut z = seed ^ k.wrapping_mul(0x9E37_79B9_7F4A_7C15);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);

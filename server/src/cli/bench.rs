@@ -39,6 +39,10 @@ pub enum BenchCommand {
     /// Merge six full frames with `mendcell merge` and report its wall time
     /// and peak memory against the goals (≤ 10 s, ≤ 2 GB).
     Merge(super::bench_merge::MergeArgs),
+    /// Run the scan-to-damage sequence over a seeded family of cases (any
+    /// part, clamping and damage kind) and print one row per case and a
+    /// summary against the bars; --strict exits 1 on a missed bar.
+    Family(super::bench_family::FamilyArgs),
 }
 
 #[derive(Debug, Args)]
@@ -74,6 +78,7 @@ pub fn run(
 ) -> anyhow::Result<()> {
     match command {
         BenchCommand::Merge(args) => super::bench_merge::run(args, config, out),
+        BenchCommand::Family(args) => super::bench_family::run(args, settings, out),
         BenchCommand::Stream(args) => {
             let runtime = tokio::runtime::Builder::new_multi_thread()
                 .enable_all()

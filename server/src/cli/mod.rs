@@ -1,6 +1,7 @@
 //! The `mendcell` command line.
 
 pub mod bench;
+pub mod bench_family;
 pub mod bench_merge;
 pub mod demo;
 pub mod gcode;

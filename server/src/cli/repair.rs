@@ -186,6 +186,8 @@ pub fn run_repair(
     timings.insert("write", t.elapsed().as_secs_f64() * 1e3);
     timings.insert("total", total.elapsed().as_secs_f64() * 1e3);
     let mut report = report_json(&result, &timings);
+    report["symmetry"] = json!(mend_geometry::pipeline::nominal_symmetry(&nominal.mesh)
+        .map_or_else(|_| "unknown".to_string(), |s| s.name()));
     add_plan(&mut report, &plan);
     let fragment = super::toolpath::report_json(&toolpaths);
     report["toolpaths"] = fragment["toolpaths"].clone();
@@ -347,6 +349,7 @@ pub fn report_json(
         .map(|r| {
             json!({
                 "id": r.id,
+                "kind": r.kind.name(),
                 "points": r.scan_points.len(),
                 "gap_fill_points": r.nominal_points.len(),
                 "volume_mm3": r.volume_mm3,
