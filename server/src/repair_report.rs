@@ -29,6 +29,7 @@ pub fn report_json(
         .map(|r| {
             json!({
                 "id": r.id,
+                "kind": r.kind.name(),
                 "points": r.scan_points.len(),
                 "gap_fill_points": r.nominal_points.len(),
                 "volume_mm3": r.volume_mm3,
