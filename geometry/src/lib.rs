@@ -18,6 +18,7 @@ pub mod math;
 pub mod mesh;
 pub mod pipeline;
 pub mod registration;
+pub mod stock;
 pub mod strategy;
 pub mod synth;
 pub mod toolpath;

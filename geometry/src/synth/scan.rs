@@ -173,6 +173,9 @@ pub struct ScanScene {
     /// The fixture plate: a black square at the table's z = 0 (at home),
     /// centred on the yaw axis, moving with the table.
     pub plate_half_size_mm: f64,
+    /// When set, the scanner sees this material (F0 with the table at home,
+    /// as the programs left it) instead of `part`.
+    pub stock: Option<std::sync::Arc<crate::stock::Stock>>,
 }
 
 /// A pose of `nominal` on the plate with the table at home: yawed by
@@ -230,6 +233,7 @@ pub fn default_scene(part: DamagedPart) -> ScanScene {
         table,
         machine_from_scanner: scanner_looking_at(&target, 500.0, 35.0),
         plate_half_size_mm: 150.0,
+        stock: None,
     }
 }
 
@@ -318,20 +322,31 @@ impl<'a> PosedScene<'a> {
 
     /// The first surface along the unit ray `dir_in_scanner` from the scanner.
     pub fn cast(&self, dir_in_scanner: &Vector3, max_t: f64) -> Option<SceneHit> {
-        let o_n = Point3::from(self.nominal_from_scanner.translation.vector);
-        let d_n = self.nominal_from_scanner.rotation * dir_in_scanner;
-        let part = self.scene.part.cast_ray(&o_n, &d_n, max_t);
-        let mut best = part.map(|h| SceneHit {
-            t: h.t,
-            point_in_scanner: Point3::from(dir_in_scanner * h.t),
-            normal_in_scanner: self
-                .nominal_from_scanner
-                .inverse_transform_vector(&h.normal),
-            surface: Surface::Part { damaged: h.damaged },
-        });
         // The plate at home is the plane z = z_axis of F0.
         let o_h = Point3::from(self.home_from_scanner.translation.vector);
         let d_h = self.home_from_scanner.rotation * dir_in_scanner;
+        let mut best = if let Some(stock) = &self.scene.stock {
+            stock
+                .cast_ray(&o_h, &d_h, max_t)
+                .map(|(t, normal)| SceneHit {
+                    t,
+                    point_in_scanner: Point3::from(dir_in_scanner * t),
+                    normal_in_scanner: self.home_from_scanner.inverse_transform_vector(&normal),
+                    surface: Surface::Part { damaged: false },
+                })
+        } else {
+            let o_n = Point3::from(self.nominal_from_scanner.translation.vector);
+            let d_n = self.nominal_from_scanner.rotation * dir_in_scanner;
+            let part = self.scene.part.cast_ray(&o_n, &d_n, max_t);
+            part.map(|h| SceneHit {
+                t: h.t,
+                point_in_scanner: Point3::from(dir_in_scanner * h.t),
+                normal_in_scanner: self
+                    .nominal_from_scanner
+                    .inverse_transform_vector(&h.normal),
+                surface: Surface::Part { damaged: h.damaged },
+            })
+        };
         let c = self.scene.table.yaw_axis_point;
         if d_h.z != 0.0 {
             let t = (c.z - o_h.z) / d_h.z;
