@@ -625,3 +625,46 @@ fn the_scanner_sees_a_stock_as_it_sees_the_mesh() {
         "worst point {worst} mm off the surface"
     );
 }
+
+#[test]
+fn a_move_made_with_the_table_turned_cuts_the_turned_stock() {
+    use mend_geometry::kinematics::TableKinematics;
+
+    // A block on the yaw axis; the machine cuts a slot along machine x
+    // with the table yawed 90°, which is a slot along y of the stock.
+    let table = TableKinematics::default();
+    let c = table.yaw_axis_point;
+    let mut mesh = TriMesh::cuboid(Vector3::new(40.0, 40.0, 20.0));
+    for v in &mut mesh.vertices {
+        *v += Vector3::new(c.x - 20.0, c.y - 20.0, c.z);
+    }
+    let mut stock = Stock::from_mesh(&mesh, &StockConfig::default()).expect("stock");
+    let stock_from_machine = table.posed_from_home(90.0, 0.0).inverse();
+    let top = c.z + 20.0;
+    let m = ToolMove::line(
+        Point3::new(c.x - 30.0, c.y + 5.0, top - 1.0),
+        Point3::new(c.x + 30.0, c.y + 5.0, top - 1.0),
+    )
+    .transformed(&stock_from_machine);
+    stock.cut(&Cutter::flat(4.0, 15.0), &[m]).expect("cut");
+    let depth_at = |x: f64, y: f64| top - down(&stock, x, y).expect("hit").0;
+    // Machine y = c.y + 5 at yaw 90° is stock x = c.x + 5 (yaw turns +x
+    // onto +y), or c.x − 5 for the opposite sense: one of them is cut, all
+    // along y.
+    let (plus, minus) = (
+        depth_at(c.x + 5.0, c.y + 12.0),
+        depth_at(c.x - 5.0, c.y + 12.0),
+    );
+    assert!(
+        ((plus - 1.0).abs() < 1e-3) ^ ((minus - 1.0).abs() < 1e-3),
+        "cut depths {plus} / {minus}"
+    );
+    let x_cut = if (plus - 1.0).abs() < 1e-3 {
+        c.x + 5.0
+    } else {
+        c.x - 5.0
+    };
+    assert!((depth_at(x_cut, c.y - 12.0) - 1.0).abs() < 1e-3);
+    // Not along the machine's x in the stock.
+    assert!(depth_at(c.x + 12.0, c.y + 5.0).abs() < 1e-3);
+}

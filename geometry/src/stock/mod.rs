@@ -142,6 +142,22 @@ impl ToolMove {
     pub fn with_axis(self, tool_axis: Vector3) -> ToolMove {
         ToolMove { tool_axis, ..self }
     }
+
+    /// This move, given in the frame `source`, in the stock's frame: for a
+    /// move the machine made with the table at (a, b), `stock_from_source`
+    /// is `table.posed_from_home(a, b).inverse()` (the stock turns with the
+    /// table, the spindle does not).
+    pub fn transformed(self, stock_from_source: &crate::math::Isometry3) -> ToolMove {
+        ToolMove {
+            from: stock_from_source * self.from,
+            to: stock_from_source * self.to,
+            arc: self.arc.map(|a| ArcCentre {
+                centre: stock_from_source * a.centre,
+                normal: stock_from_source * a.normal,
+            }),
+            tool_axis: stock_from_source * self.tool_axis,
+        }
+    }
 }
 
 /// What a batch of moves did.
