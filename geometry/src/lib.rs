@@ -19,6 +19,7 @@ pub mod mesh;
 pub mod pipeline;
 pub mod registration;
 pub mod repair;
+pub mod stock;
 pub mod strategy;
 pub mod synth;
 pub mod toolpath;
