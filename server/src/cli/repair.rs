@@ -151,7 +151,9 @@ pub fn run_repair(
         &nominal_in_machine,
         &regions,
         &result.clean_scan,
-        &settings.strategy.config(&settings.table),
+        &settings
+            .strategy
+            .config_for_tool(&settings.table, &settings.toolpath),
         &settings.toolpath_config("offline"),
         &mut |s: PrepareStage| on_stage(s.name()),
     );
