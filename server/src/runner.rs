@@ -23,7 +23,7 @@ use tokio::sync::{broadcast, Mutex};
 
 use crate::artifacts::{ArtifactError, ArtifactStore};
 use crate::events::CellEvent;
-use crate::jobs::state::{step, Action, Event, Rejected, Step};
+use crate::jobs::state::{step, Action, Event, Rejected, State, Step};
 use crate::store::{ArtifactRecord, JobRecord, NewTransition, Store, StoreError, TransitionRecord};
 
 /// A step executor for tests and dry runs; never in the daemon.
@@ -42,6 +42,11 @@ pub enum RunnerError {
     Store(StoreError),
     #[error(transparent)]
     Artifact(#[from] ArtifactError),
+    /// Another job holds the cell (its part is clamped); nothing changed.
+    #[error(
+        "job {holder} holds the cell ({state}); finish or abort job {holder} before starting another"
+    )]
+    CellHeld { holder: i64, state: String },
 }
 
 impl From<StoreError> for RunnerError {
@@ -335,6 +340,35 @@ impl Runner {
         ids
     }
 
+    /// The one-job-at-a-time lease, derived from the stored states: a job
+    /// may take the cell only when no other job holds it. Checked under the
+    /// transition lock, so of many concurrent starts exactly one wins, and
+    /// read from the database, so a job that holds the cell keeps it across
+    /// a daemon restart (it comes back `interrupted`, still holding).
+    async fn check_cell_free(&self, job_id: i64) -> Result<(), RunnerError> {
+        let mut holding: Vec<&str> = State::all()
+            .into_iter()
+            .filter(|s| s.holds_cell())
+            .map(State::name)
+            .collect();
+        holding.sort_unstable();
+        holding.dedup();
+        let holder = self
+            .inner
+            .store
+            .jobs_in(&holding)
+            .await?
+            .into_iter()
+            .find(|j| j.id != job_id && j.state.holds_cell());
+        match holder {
+            Some(j) => Err(RunnerError::CellHeld {
+                holder: j.id,
+                state: j.state.to_string(),
+            }),
+            None => Ok(()),
+        }
+    }
+
     async fn apply_locked(
         &self,
         running: &mut HashMap<i64, Running>,
@@ -353,6 +387,9 @@ impl Runner {
                 .await?
                 .ok_or(RunnerError::NoSuchJob(job_id))?;
             let (to, actions) = step(job.state, &event)?;
+            if to.holds_cell() && !job.state.holds_cell() {
+                self.check_cell_free(job_id).await?;
+            }
             let (parameters, artifacts) = event_details(&event);
             let transition = self
                 .inner

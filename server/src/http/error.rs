@@ -92,6 +92,9 @@ impl From<RunnerError> for ApiError {
             RunnerError::NoSuchJob(id) => ApiError::not_found(format!("no job with id {id}")),
             RunnerError::Store(e) => e.into(),
             RunnerError::Artifact(e) => ApiError::internal(&e),
+            e @ RunnerError::CellHeld { .. } => {
+                ApiError::new(StatusCode::CONFLICT, "cell_held", e.to_string())
+            }
         }
     }
 }

@@ -275,7 +275,7 @@ pub struct ActionRequest {
     responses((status = 200, description = "applied", body = JobDetail),
         (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
         (status = 404, description = "unknown job or action", body = ErrorBody),
-        (status = 409, description = "the job's state does not allow the action", body = ErrorBody)))]
+        (status = 409, description = "the job's state does not allow the action, or another job holds the cell (code `cell_held`, naming it)", body = ErrorBody)))]
 pub async fn job_action(
     State(state): State<AppState>,
     caller: Caller,

@@ -159,6 +159,15 @@ impl State {
         matches!(self, State::Printed | State::Aborted)
     }
 
+    /// Whether a job in this state holds the cell. The cell is one physical
+    /// resource and the part stays clamped from the first scan to the job's
+    /// end: gates, pauses, failures (a retry re-runs the step on the same
+    /// part) and interruptions by a daemon restart all hold it, until the
+    /// job is printed or aborted.
+    pub fn holds_cell(self) -> bool {
+        !matches!(self, State::Created) && !self.is_final()
+    }
+
     /// Every state, for exhaustive tests and documentation.
     pub fn all() -> Vec<State> {
         let mut all = vec![
@@ -417,6 +426,18 @@ pub fn step(state: State, event: &Event) -> Result<(State, Vec<Action>), Rejecte
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_job_holds_the_cell_from_its_first_scan_to_printed_or_aborted() {
+        for state in State::all() {
+            let free = matches!(state, State::Created | State::Printed | State::Aborted);
+            assert_eq!(state.holds_cell(), !free, "{state}");
+        }
+        // A start is the only way onto the cell: every event from a state
+        // that does not hold it either leaves it free or is a start.
+        let (to, _) = step(State::Created, &Event::Start).unwrap();
+        assert!(to.holds_cell());
+    }
 
     fn event_by_name(name: &str) -> Event {
         match name {
