@@ -57,7 +57,19 @@ const O_KEYWORDS: [&str; 15] = [
 pub(crate) fn lex_line(raw: &str, line: usize, block_delete: bool) -> Result<Lexed, GcodeError> {
     let raw = raw.strip_suffix('\r').unwrap_or(raw);
     let trimmed = raw.trim_start();
-    if trimmed.starts_with('%') {
+    if let Some(rest) = trimmed.strip_prefix('%') {
+        // RS274/NGC 3.3 (and LinuxCNC): a percent line holds nothing else.
+        // Fusion 360 posts notes such as "% vfd enable"; LinuxCNC refuses
+        // them, and taking one for the program end would drop the cutting
+        // after it.
+        if !rest.trim().is_empty() {
+            return Err(GcodeErrorKind::Syntax(
+                "'%' followed by text: a '%' line must hold nothing else (it opens or \
+                 closes the program); write the note as a comment '( … )'"
+                    .into(),
+            )
+            .at(line));
+        }
         return Ok(Lexed::Percent);
     }
     let mut body = trimmed;

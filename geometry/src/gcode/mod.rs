@@ -8,9 +8,22 @@
 //! RS274/NGC subset described in the NIST RS274/NGC Interpreter v3 report
 //! (Kramer, Proctor, Messina 2000) as LinuxCNC implements it; where the two
 //! differ, LinuxCNC's behaviour wins (it is our cross-check, see
-//! `server/tests/gcode_rs274.rs`). Parameters, expressions, O-word subroutines,
-//! canned cycles and cutter / tool-length compensation are rejected with an
-//! "unsupported: …" error that names the line, never silently mis-executed.
+//! `server/tests/gcode_rs274.rs` and `server/tests/gcode_corpus.rs`).
+//!
+//! Supported beyond plain motion: the tool table (`G10 L1/L10/L11`), tool
+//! length offsets (`G43 H`, `G43.1`, `G43.2`, `G49`), cutter radius
+//! compensation `G41/G42 D` and `G41.1/G42.1` in G17 and G18 (entry line,
+//! convex-corner arcs, concave corners pulled back, the gouging errors of
+//! RS274/NGC; see `interp/comp.rs`), work offsets with rotation (`G10 L2/L20
+//! … R`), `G52`, `G92`/`G92.1`/`G92.2`/`G92.3`, and KMotionCNC / Fanuc
+//! subprograms `M98 P… L…` / `M99` within the file. Parameters, expressions,
+//! O-word flow control, canned cycles and an arc as the compensation entry
+//! move are rejected with an "unsupported: …" error that names the line,
+//! never silently mis-executed.
+//!
+//! Machine coordinates include the tool length offset: under `G43 H1` with
+//! tool 1 50 mm long, `G0 Z0` ends at machine Z 50 (the spindle's point),
+//! as LinuxCNC's canonical layer computes it.
 //!
 //! Pure: no I/O, no clock.
 
@@ -18,6 +31,7 @@ mod arc;
 mod error;
 mod interp;
 mod lexer;
+mod tools;
 mod write;
 
 #[cfg(test)]
@@ -26,6 +40,7 @@ mod tests;
 pub use arc::{flatten_arcs, FlattenError};
 pub use error::{GcodeError, GcodeErrorKind};
 pub use interp::parse_program;
+pub use tools::{Tool, ToolTable};
 pub use write::{format_move, to_gcode};
 
 use crate::math::Point3;
@@ -123,6 +138,9 @@ pub struct GcodeConfig {
     /// the last feed of its previous run, which programs such as
     /// testG17G18G19.ngc rely on.
     pub initial_feed_mm_per_min: Option<f64>,
+    /// The cell's tool table (config.toml `[tools]`): what `G43 H…` and
+    /// `G41/G42 D…` read. A program's `G10 L1/L10/L11` changes its own copy.
+    pub tools: ToolTable,
 }
 
 impl Default for GcodeConfig {
@@ -135,6 +153,7 @@ impl Default for GcodeConfig {
             block_delete: true,
             arc_radius_tolerance_mm: 0.002,
             initial_feed_mm_per_min: None,
+            tools: ToolTable::default(),
         }
     }
 }
@@ -307,6 +326,10 @@ impl Event {
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Program {
     pub events: Vec<Event>,
+    /// What the program does that a reader should know although it runs:
+    /// e.g. it ends without M2/M30 or a closing `%` (RS274/NGC refuses that;
+    /// we run it to the end of the file and say so).
+    pub warnings: Vec<GcodeError>,
 }
 
 /// Totals over a program.

@@ -156,8 +156,42 @@ fn checksums_are_verified() {
 
 #[test]
 fn percent_delimits_the_program() {
-    let p = ok("%\nG0 X1\n%\nthis is not G-code at all");
+    // Opened on its first line, closed by the next %; comments after it are fine.
+    let p = ok("\n%\nG0 X1\n%\n(the end)\n\n");
     assert_eq!(p.moves().count(), 1);
+    assert!(p.warnings.is_empty(), "{:?}", p.warnings);
+    // Program text after the closing % would never run: refused at the %.
+    let e = err("%\nG0 X1\n%\nG1 X2 F100\nM2\n");
+    assert_eq!(e.line, 3, "{e}");
+    assert!(e.to_string().contains("line 4 after it"), "{e}");
+    // Fusion 360's "% vfd enable" note mid-file: an error at that line,
+    // never an early end.
+    let e = err("G21\nG0 X1\n% vfd enable\nG1 X2 F100\nM2\n");
+    assert_eq!(e.line, 3, "{e}");
+    assert!(e.to_string().contains("'%' followed by text"), "{e}");
+    // A bare % in a program that did not open with one.
+    let e = err("G0 X1\n%\nG1 X2 F100\nM2\n");
+    assert_eq!(e.line, 2, "{e}");
+    assert!(e.to_string().contains("middle of the program"), "{e}");
+    // Text after M2 is not read (subprograms live there).
+    assert_eq!(ok("G0 X1\nM2\n% anything\n").moves().count(), 1);
+}
+
+#[test]
+fn a_program_without_an_end_runs_with_a_warning() {
+    let p = ok("G0 X1\nG0 X2\n");
+    assert_eq!(p.moves().count(), 2);
+    assert_eq!(p.warnings.len(), 1);
+    let w = p.warnings[0].to_string();
+    assert!(w.contains("without M2 or M30"), "{w}");
+    let p = ok("%\nG0 X1\n");
+    assert!(
+        p.warnings[0].to_string().contains("closing '%'"),
+        "{:?}",
+        p.warnings
+    );
+    assert!(ok("G0 X1\nM30\n").warnings.is_empty());
+    assert!(ok("%\nG0 X1\n%\n").warnings.is_empty());
 }
 
 #[test]
@@ -180,8 +214,6 @@ fn parameters_expressions_and_subroutines_are_unsupported_with_the_line() {
         ("G0 X[1+2]", 1, "expression"),
         ("G0 X0\nG0 X0\nO100 sub", 3, "O100 sub"),
         ("o<square> call", 1, "named O-word"),
-        ("M98 P100 L3", 1, "M98"),
-        ("M99", 1, "M99"),
     ] {
         let e = err(text);
         assert_eq!(e.line, line, "{text}: {e}");
@@ -454,9 +486,9 @@ fn work_offsets_g10_g53_and_g92() {
     let m = moves(&p);
     assert_pos(m[1].end, 11.0, 11.0, 0.0, 0.0, 0.0);
     assert_pos(m[2].end, 1.0, 11.0, 0.0, 0.0, 0.0);
-    assert!(err("G10 L1 P1 X1")
+    assert!(err("G10 L3 P1 X1")
         .to_string()
-        .contains("unsupported: G10 L1"));
+        .contains("unsupported: G10 L3"));
     assert!(err("G10 L2 P9 X1").to_string().contains("G10 L2 P"));
     assert!(err("G92").to_string().contains("axis word"));
     assert!(err("G10 L2 P2 G0 X1")
@@ -581,10 +613,11 @@ fn unknown_axes_words_and_features_are_errors() {
     assert!(err("G0 X1 P2").to_string().contains("P word is not used"));
     assert!(err("G0 X1 I2").to_string().contains("I word is not used"));
     assert!(err("G7").to_string().contains("lathe"));
-    assert!(err("G41 D1")
-        .to_string()
-        .contains("cutter radius compensation"));
-    assert!(err("G43 H1").to_string().contains("tool length"));
+    // The default tool table is empty: only tool 0 has offsets (zero).
+    assert!(err("G41 D1").to_string().contains("not in the tool table"));
+    assert!(err("G43 H1").to_string().contains("not in the tool table"));
+    assert!(err("G0 X1 H1").to_string().contains("H word is not used"));
+    assert!(err("G0 X1 D1").to_string().contains("D word is not used"));
     assert!(err("G81 X0 Z-1 R1").to_string().contains("canned cycle"));
     assert!(err("G93").to_string().contains("inverse-time"));
     assert!(matches!(
@@ -826,27 +859,26 @@ const EXPECTED: &[(&str, Option<(usize, &str)>)] = &[
         "kmotion/RigidTapMach3.ngc",
         Some((2, "unsupported: parameters")),
     ),
-    ("kmotion/Subroutine.ngc", Some((2, "unsupported: M98"))),
+    ("kmotion/Subroutine.ngc", None),
     (
         "kmotion/SubroutineWithConditionals.ngc",
         Some((2, "unsupported: parameters")),
     ),
     ("kmotion/TESTCURVEOFTERROR3DEG.NC", None),
-    (
-        "kmotion/TestG85.ngc",
-        Some((2, "unsupported: G43 (tool length offset)")),
-    ),
+    // The default tool table is empty (config.toml [tools]): these name
+    // tools it lacks. gcode_rs274.rs and gcode_corpus.rs run them with one.
+    ("kmotion/TestG85.ngc", Some((2, "not in the tool table"))),
     (
         "kmotion/ToolLengthOffsetsDemo.ngc",
-        Some((17, "unsupported: G42 (cutter radius compensation)")),
+        Some((17, "not in the tool table")),
     ),
     (
         "kmotion/ToolOffsetsDemo.ngc",
-        Some((10, "unsupported: G42 (cutter radius compensation)")),
+        Some((10, "not in the tool table")),
     ),
     (
         "kmotion/ToolRadiusInternalContour.ngc",
-        Some((20, "unsupported: G41 (cutter radius compensation)")),
+        Some((20, "not in the tool table")),
     ),
     ("kmotion/circleXY_XZ_YZ.ngc", None),
     ("kmotion/ear.ngc", None),
@@ -1052,4 +1084,292 @@ fn shared_helix_and_fixture_offsets() {
     assert_pos(m[1].end, 25.4 * 0.9, 25.4 * 1.8, 25.4 * 2.7, 0.0, 0.0);
     assert_pos(m[2].end, 25.4 * 1.4, 25.4 * 1.5, 25.4 * 1.6, 0.0, 0.0);
     assert_pos(m[3].end, 0.0, 0.0, 0.0, 0.0, 0.0);
+}
+
+fn with_tools(tools: &[(u32, f64, f64)]) -> GcodeConfig {
+    let mut table = ToolTable::default();
+    for &(n, length_mm, diameter_mm) in tools {
+        table.insert(
+            n,
+            Tool {
+                length_mm,
+                x_offset_mm: 0.0,
+                diameter_mm,
+            },
+        );
+    }
+    GcodeConfig {
+        tools: table,
+        ..GcodeConfig::default()
+    }
+}
+
+fn parse_with(text: &str, config: &GcodeConfig) -> Program {
+    parse_program(text, config).unwrap_or_else(|e| panic!("{text:?} should parse: {e}"))
+}
+
+fn err_with(text: &str, config: &GcodeConfig) -> GcodeError {
+    match parse_program(text, config) {
+        Ok(p) => panic!("{text:?} should fail, got {p:?}"),
+        Err(e) => e,
+    }
+}
+
+fn ends(p: &Program) -> Vec<Position> {
+    p.moves().map(|m| m.end).collect()
+}
+
+#[test]
+fn tool_length_offsets_raise_the_spindle_by_the_table_length() {
+    let config = with_tools(&[(1, 50.0, 6.0), (2, 20.0, 0.0)]);
+    let p = parse_with(
+        "G21 T1 M6 G43\nG0 Z0\nG43 H2\nG0 X1\nG0 Z0\nG49\nG0 Z0\n\
+         G43.1 Z2.5\nG0 Z0\nG43.2 H2\nG0 Z0\nG43\nG0 Z0\nM2\n",
+        &config,
+    );
+    let z: Vec<f64> = ends(&p).iter().map(|e| e.z).collect();
+    // G43 alone takes the loaded tool; changing the offset does not move.
+    assert_eq!(z, vec![50.0, 50.0, 20.0, 0.0, 2.5, 22.5, 50.0]);
+    // Inches: the offset itself stays in mm.
+    let p = parse_with("G20 G43 H2\nG0 Z1\nM2\n", &config);
+    assert!(close(last_end(&p).z, 25.4 + 20.0));
+    // A tool the table lacks, and G43 under cutter compensation.
+    let e = err_with("G43 H3\n", &config);
+    assert!(e.to_string().contains("not in the tool table"), "{e}");
+    let e = err_with("T3\n", &config);
+    assert!(e.to_string().contains("not in the tool table"), "{e}");
+    let e = err_with("G0 X-10\nG41 D2\nG43 H1\n", &config);
+    assert_eq!(e.line, 3);
+    assert!(
+        e.to_string()
+            .contains("while cutter radius compensation is on"),
+        "{e}"
+    );
+}
+
+#[test]
+fn g10_l1_l10_l11_change_the_program_s_tool_table() {
+    let config = with_tools(&[(1, 50.0, 6.0), (2, 20.0, 0.0)]);
+    // L1: the values as given; the offset in effect changes only with G43.
+    let p = parse_with("T2 M6 G43\nG10 L1 P2 Z5\nG0 Z0\nG43\nG0 Z0\nM2\n", &config);
+    assert_eq!(
+        ends(&p).iter().map(|e| e.z).collect::<Vec<_>>(),
+        [20.0, 5.0]
+    );
+    // L10: with tool 2's new offset the current point reads Z5.
+    let p = parse_with(
+        "T1 M6 G43\nG0 Z10\nG10 L10 P2 Z5\nG43 H2\nG0 Z5\nG0 Z0\nM2\n",
+        &config,
+    );
+    let z: Vec<f64> = ends(&p).iter().map(|e| e.z).collect();
+    assert_eq!(z, vec![60.0, 60.0, 55.0]);
+    // L11: against G59.3 (zero here): the length is the machine Z − 5.
+    let p = parse_with(
+        "T1 M6 G43\nG0 Z10\nG10 L11 P2 Z5\nG43 H2\nG0 Z0\nM2\n",
+        &config,
+    );
+    assert!(close(last_end(&p).z, 55.0));
+    // R sets the radius (diameter 2R) for G41/G42.
+    let p = parse_with(
+        "G10 L1 P2 R1\nG0 X-10 Y-10\nG41 D2\nG1 X0 Y0 F100\nG1 X10\nG40\nM2\n",
+        &config,
+    );
+    assert!(close(last_end(&p).y, 1.0), "{:?}", last_end(&p));
+    // The caller's table is untouched.
+    assert_eq!(config.tools.get(2).unwrap().length_mm, 20.0);
+}
+
+#[test]
+fn g10_l2_rotation_and_l20_as_linuxcnc_computes_them() {
+    // Values from rs274 (LinuxCNC 2.9) on the same program.
+    let p = ok(
+        "G21 G0 X10 Y5\nG10 L2 P1 X3 Y4 R30\nG0 X1 Y0\nG91 G0 X1\nG90\n\
+                G92 X0 Y0\nG0 X1 Y1\nG10 L20 P1 X0 Y0\nG0 X2 Y2\nM2\n",
+    );
+    let e = ends(&p);
+    let c = 30f64.to_radians().cos();
+    let s = 30f64.to_radians().sin();
+    assert_pos(e[1], 3.0 + c, 4.0 + s, 0.0, 0.0, 0.0);
+    assert_pos(e[2], 3.0 + 2.0 * c, 4.0 + 2.0 * s, 0.0, 0.0, 0.0);
+    assert_pos(e[3], 3.0 + 3.0 * c - s, 4.0 + 3.0 * s + c, 0.0, 0.0, 0.0);
+    // L20 made the current point read X0 Y0 (with G92 (2, 0) and the
+    // rotation): origin (3.3660, 5.3660).
+    let (ox, oy) = (e[3].x - 2.0 * c, e[3].y - 2.0 * s);
+    assert!((ox - 3.3660).abs() < 1e-4 && (oy - 5.3660).abs() < 1e-4);
+    assert_pos(
+        e[4],
+        ox + 4.0 * c - 2.0 * s,
+        oy + 4.0 * s + 2.0 * c,
+        0.0,
+        0.0,
+        0.0,
+    );
+    // An arc's centre offset turns with the system.
+    let p = ok("G10 L2 P1 R90\nG0 X0 Y0\nG2 X2 Y0 I1 J0 F100\nM2\n");
+    let m = moves(&p)[1];
+    assert!(close(m.end.x, 0.0) && close(m.end.y, 2.0), "{:?}", m.end);
+    let c = center_of(&m);
+    assert!(close(c.x, 0.0) && close(c.y, 1.0), "{c:?}");
+    let e = err("G10 L2 P1 R10\nG18 G2 X1 Z1 R2 F100\n");
+    assert!(e.to_string().contains("rotated coordinate system"), "{e}");
+}
+
+#[test]
+fn g92_family_and_g52_offsets() {
+    // rs274: G92 X1 Y1 at (10, 5) sets (9, 4); G92.2 clears it, G92.3
+    // brings it back, G92.1 clears it and what G92.3 would restore.
+    let p = ok(
+        "G21 G0 X10 Y5\nG92 X1 Y1\nG92.2\nG0 X0\nG92.3\nG0 X0\nG92.1\nG0 X0\nG92.3\nG0 X1\nM2\n",
+    );
+    let x: Vec<f64> = ends(&p).iter().map(|e| e.x).collect();
+    assert_eq!(x, vec![10.0, 0.0, 9.0, 0.0, 1.0]);
+    // G52: the local offset is the axis words themselves.
+    let p = ok("G21 G52 X5 Y5\nG0 X0 Y0\nG52 X0\nG0 X1\nM2\n");
+    let e = ends(&p);
+    assert_pos(e[0], 5.0, 5.0, 0.0, 0.0, 0.0);
+    assert_pos(e[1], 1.0, 5.0, 0.0, 0.0, 0.0);
+}
+
+#[test]
+fn m98_runs_the_subprogram_l_times_and_m99_returns() {
+    let sub = "G0 X0\nM98 P100 L3\nG0 Y5\nM2\nO100 (square step)\nG91 G1 X1 F100\nG90\nM99\n";
+    let p = ok(sub);
+    let x: Vec<f64> = ends(&p).iter().map(|e| e.x).collect();
+    assert_eq!(x, vec![0.0, 1.0, 2.0, 3.0, 3.0]);
+    // The moves keep the line of the subprogram's text.
+    assert_eq!(moves(&p)[1].line, 6);
+    assert!(p.warnings.is_empty());
+    // L0 runs nothing; no L runs it once; nesting works.
+    assert_eq!(ok(&sub.replace("L3", "L0")).moves().count(), 2);
+    assert_eq!(ok(&sub.replace(" L3", "")).moves().count(), 3);
+    let nested = "M98 P1\nM2\nO1\nM98 P2 L2\nM99\nO2\nG91 G0 X1\nM99\n";
+    assert_eq!(last_end(&ok(nested)).x, 2.0);
+    // What cannot run.
+    let e = err("G0 X0\nM98 P7\nM2\n");
+    assert_eq!(e.line, 2);
+    assert!(e.to_string().contains("not in this file"), "{e}");
+    let e = err("G0 X0\nM99\n");
+    assert_eq!(e.line, 2);
+    assert!(e.to_string().contains("outside a subprogram"), "{e}");
+    let e = err("M98 P1\nM2\nO1\nM98 P1\nM99\n");
+    assert!(e.to_string().contains("nested more than 10"), "{e}");
+    let e = err("M98 P1\nM2\nO1\nG0 X1\n");
+    assert!(e.to_string().contains("ends inside a subprogram"), "{e}");
+    assert!(err("M98\n").to_string().contains("M98 needs P"));
+    assert!(err("M99 P3\n").to_string().contains("P word is not used"));
+}
+
+#[test]
+fn cutter_compensation_offsets_lines_rounds_convex_and_trims_concave_corners() {
+    // Tool 1: 2 mm diameter. Derived by hand from RS274/NGC's rules:
+    // the entry ends tangent to the radius circle about (0, 0); the left
+    // turn at (0, 0) is convex for a left-side tool (an arc about the
+    // corner); the left turns at (10, 0) and (10, 10) are concave (the
+    // offset lines y = 1, x = 9, y = 9 meet).
+    let config = with_tools(&[(1, 0.0, 2.0)]);
+    let p = parse_with(
+        "G21 F100\nG0 X-10 Y-10\nG41 D1\nG1 X0 Y0\nG1 X10 Y0\nG1 X10 Y10\nG1 X0 Y10\nG40\nG0 X-10 Y20\nM2\n",
+        &config,
+    );
+    let m = moves(&p);
+    let h = std::f64::consts::FRAC_1_SQRT_2;
+    assert_eq!(m.len(), 7, "{m:?}");
+    assert_pos(m[1].end, -h, h, 0.0, 0.0, 0.0);
+    assert!(
+        matches!(
+            m[2].kind,
+            MoveKind::Arc {
+                clockwise: true,
+                turns: 1,
+                ..
+            }
+        ),
+        "{:?}",
+        m[2]
+    );
+    let c = center_of(&m[2]);
+    assert!(close(c.x, 0.0) && close(c.y, 0.0), "{c:?}");
+    assert_pos(m[2].end, 0.0, 1.0, 0.0, 0.0, 0.0);
+    assert_pos(m[3].end, 9.0, 1.0, 0.0, 0.0, 0.0);
+    assert_pos(m[4].end, 9.0, 9.0, 0.0, 0.0, 0.0);
+    assert_pos(m[5].end, 0.0, 9.0, 0.0, 0.0, 0.0);
+    // Each move starts where the previous one ends, trimmed ends included.
+    for pair in m.windows(2) {
+        assert_pos(
+            pair[1].start,
+            pair[0].end.x,
+            pair[0].end.y,
+            pair[0].end.z,
+            0.0,
+            0.0,
+        );
+    }
+    // The exit move runs from the compensated point.
+    assert_pos(m[6].end, -10.0, 20.0, 0.0, 0.0, 0.0);
+    // G42 on the same path puts the tool on the other side.
+    let p = parse_with(
+        "G21 F100\nG0 X-10 Y1\nG42 D1\nG1 X0 Y0\nG1 X10 Y0\nG40\nM2\n",
+        &config,
+    );
+    assert!(close(last_end(&p).y, -1.0), "{:?}", last_end(&p));
+    // A zero-radius tool cuts the programmed path.
+    let zero = with_tools(&[(1, 0.0, 0.0)]);
+    let p = parse_with(
+        "G21 F100\nG0 X-10\nG41 D1\nG1 X0 Y0\nG1 X10\nG40\nM2\n",
+        &zero,
+    );
+    assert_pos(last_end(&p), 10.0, 0.0, 0.0, 0.0, 0.0);
+}
+
+#[test]
+fn cutter_compensation_refuses_what_would_gouge() {
+    let config = with_tools(&[(1, 0.0, 2.0)]);
+    // Entry move no longer than the radius.
+    let e = err_with("G21 F100\nG0 X0 Y0\nG41 D1\nG1 X0.5\n", &config);
+    assert_eq!(e.line, 4);
+    assert!(e.to_string().contains("entry move is not longer"), "{e}");
+    // A slot narrower than the tool: the pulled-back corner reverses the move.
+    let e = err_with(
+        "G21 F100\nG0 X-10 Y-10\nG41 D1\nG1 X0 Y0\nG1 X10 Y0\nG1 Y0.5\nG1 X0\nM2\n",
+        &config,
+    );
+    assert_eq!(e.line, 7);
+    assert!(e.to_string().contains("without gouging"), "{e}");
+    // An inside arc smaller than the tool.
+    let e = err_with(
+        "G21 F100\nG0 X-10 Y-10\nG41 D1\nG1 X0 Y0\nG3 X1 Y1 R0.8\nM2\n",
+        &config,
+    );
+    assert!(
+        e.to_string().contains("not smaller than this arc's radius"),
+        "{e}"
+    );
+    // The rules around it.
+    assert!(err_with("G19 G41 D1\n", &config)
+        .to_string()
+        .contains("XY (G17) and XZ (G18)"));
+    assert!(err_with("G41 D1\nG42 D1\n", &config)
+        .to_string()
+        .contains("already on"));
+    assert!(err_with("G41 D1\nG18\n", &config)
+        .to_string()
+        .contains("plane change"));
+    assert!(err_with("G41 D1\nG92 X0\n", &config)
+        .to_string()
+        .contains("G40 first"));
+    assert!(err_with("G41 D1\nG55\n", &config)
+        .to_string()
+        .contains("G40 first"));
+    assert!(err_with("G41 D1\nG28\n", &config)
+        .to_string()
+        .contains("G40 first"));
+    assert!(err_with("T1 M6\nG41\nT1 M6\n", &config)
+        .to_string()
+        .contains("tool change"));
+    let e = err_with("G21 F100\nG0 X-10\nG41 D1\nG2 X0 Y0 R6\n", &config);
+    assert!(
+        e.to_string()
+            .contains("unsupported: an arc as the first move"),
+        "{e}"
+    );
 }
