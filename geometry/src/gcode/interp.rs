@@ -734,9 +734,11 @@ impl State {
     /// axes stay; G53 takes machine coordinates).
     fn target(&self, block: &Block, machine: bool) -> Position {
         if machine {
+            // G53 places the controlled point (the tool tip) at the machine
+            // coordinate; the spindle sits the tool length above it.
             let mut t = self.pos;
             for (i, _, v) in block.axis_words() {
-                t.set(i, self.to_machine_units(i, v));
+                t.set(i, self.to_machine_units(i, v) + self.tool_offset.get(i));
             }
             return t;
         }
@@ -755,8 +757,8 @@ impl State {
         // under a rotated coordinate system, where they move together.
         let rotated = self.rotation_deg[self.coord_sys] != 0.0;
         let xy_named = block.has('X') || block.has('Y');
-        for i in 0..5 {
-            let named = block.has(AXES[i]);
+        for (i, &letter) in AXES.iter().enumerate() {
+            let named = block.has(letter);
             if named || (rotated && xy_named && i < 2) {
                 t.set(i, moved.get(i));
             }
@@ -849,7 +851,15 @@ impl State {
             None => self.motion,
         };
         // The motion that runs on this line, if any.
-        let moving = if axis_user || !has_axes {
+        // "G2 I5" with no axis word: a full circle back to the start point
+        // (LinuxCNC runs it; the end point defaults to the current one).
+        let full_circle = !axis_user
+            && !has_axes
+            && matches!(motion_now, Some(Motion::ArcCw | Motion::ArcCcw))
+            && ['I', 'J', 'K'].iter().any(|&l| block.has(l));
+        let moving = if full_circle {
+            motion_now
+        } else if axis_user || !has_axes {
             None
         } else {
             match motion_now {

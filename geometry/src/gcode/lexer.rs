@@ -182,6 +182,13 @@ fn lex_words(text: &str, line: usize) -> Result<Vec<Word>, GcodeError> {
                 )
                 .at(line))
             }
+            '@' | '^' => {
+                return Err(GcodeErrorKind::unsupported(
+                    format!("polar coordinates ({c})"),
+                    "post the program with X/Y coordinates",
+                )
+                .at(line))
+            }
             c if c.is_ascii_alphabetic() => {
                 let letter = c.to_ascii_uppercase();
                 let (word, next) = lex_value(&chars, i + 1, letter, line)?;

@@ -8,7 +8,8 @@
 //! RS274/NGC subset described in the NIST RS274/NGC Interpreter v3 report
 //! (Kramer, Proctor, Messina 2000) as LinuxCNC implements it; where the two
 //! differ, LinuxCNC's behaviour wins (it is our cross-check, see
-//! `server/tests/gcode_rs274.rs` and `server/tests/gcode_corpus.rs`).
+//! `server/tests/gcode_rs274.rs`, `geometry/tests/gcode_rs274_tools.rs` and
+//! `geometry/tests/gcode_corpus.rs`).
 //!
 //! Supported beyond plain motion: the tool table (`G10 L1/L10/L11`), tool
 //! length offsets (`G43 H`, `G43.1`, `G43.2`, `G49`), cutter radius

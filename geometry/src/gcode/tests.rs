@@ -377,7 +377,8 @@ fn arc_needs_a_centre_an_end_and_a_consistent_radius() {
     let e = err("G0 X0 F100\nG2 X1 Y1");
     assert_eq!(e.line, 2);
     assert_eq!(e.kind, GcodeErrorKind::ArcWithoutCenter { code: "G2" });
-    let e = err("G0 X0 F100\nG2 I1");
+    // I/J alone is a full circle (see below); R alone has no end.
+    let e = err("G0 X0 F100\nG2 R1");
     assert_eq!(e.kind, GcodeErrorKind::ArcWithoutEnd { code: "G2" });
     let e = err("G0 X0 F100\nG2 X1 Y0 I0 J0");
     assert_eq!(e.kind, GcodeErrorKind::ZeroRadiusArc { code: "G2" });
@@ -1372,4 +1373,24 @@ fn cutter_compensation_refuses_what_would_gouge() {
             .contains("unsupported: an arc as the first move"),
         "{e}"
     );
+}
+
+#[test]
+fn an_arc_with_only_a_centre_is_a_full_circle_and_g53_takes_the_tool_tip() {
+    let p = ok("G0 X1 Y1\nG2 I0.5 J0.5 F30\nM2\n");
+    let m = moves(&p)[1];
+    assert_pos(m.end, 1.0, 1.0, 0.0, 0.0, 0.0);
+    assert!((m.length_mm() - std::f64::consts::PI * 2.0 * 0.5f64.hypot(0.5)).abs() < 1e-9);
+    // R alone still needs an end point.
+    assert!(err("G0 X1\nG2 R1 F30\n")
+        .to_string()
+        .contains("no end point"));
+    // G53 Z0 under a 2.54 mm tool: the tip at machine Z0, the spindle above.
+    let config = with_tools(&[(1, 2.54, 0.0)]);
+    let p = parse_with("T1 M6 G43 H1\nG53 G0 Z0\nM2\n", &config);
+    assert!(close(last_end(&p).z, 2.54));
+    // Polar coordinates are refused by line.
+    assert!(err("G0 X0\nG0 @1 ^30\n")
+        .to_string()
+        .contains("line 2: unsupported: polar"));
 }

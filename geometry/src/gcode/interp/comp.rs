@@ -283,8 +283,7 @@ impl State {
         );
         let front = self.queued_front(events);
         let front_arc = front.and_then(|m| arc_turn(&m.kind));
-        let concave = beta < -SMALL
-            || beta > PI + SMALL
+        let concave = !(-SMALL..=PI + SMALL).contains(&beta)
             || (beta > PI - SMALL
                 && front_arc.is_some_and(|(turn, _, _)| (!left && turn > 0) || (left && turn < 0)));
         if !concave && beta > SMALL {
@@ -448,7 +447,8 @@ impl State {
         };
         let front = self.queued_front(events);
         let front_arc = front.and_then(|m| arc_turn(&m.kind));
-        let concave = beta < -SMALL || beta > PI + SMALL || ((beta - PI).abs() < SMALL && !inside);
+        let concave =
+            !(-SMALL..=PI + SMALL).contains(&beta) || ((beta - PI).abs() < SMALL && !inside);
         if concave {
             match front_arc {
                 None => {
