@@ -41,6 +41,8 @@ pub struct Settings {
     /// Toolpaths and the digital twin (see `toolpath_settings.rs`).
     pub toolpath: crate::toolpath_settings::ToolpathSettings,
     pub post: crate::toolpath_settings::PostSettings,
+    /// The tool table G43 / G41 / G42 read (see `cli/gcode.rs`).
+    pub tools: crate::cli::gcode::ToolsSettings,
 }
 
 impl Settings {

@@ -266,6 +266,6 @@ pub fn main() -> ExitCode {
         ),
         Command::Synth(args) => report("synth", synth::run(&args, &mut out)),
         Command::Toolpath(args) => report("toolpath", toolpath::run(&args, &settings, &mut out)),
-        Command::Gcode { command } => gcode::run(&command, &mut out),
+        Command::Gcode { command } => gcode::run(&command, &settings, &mut out),
     }
 }
