@@ -796,6 +796,7 @@ pub fn family_case(
         table,
         machine_from_scanner: scanner_looking_at(&target, 500.0, 35.0),
         plate_half_size_mm: 150.0,
+        stock: None,
     };
 
     // Sites: seen by the scanner, off the plate, apart from each other.
