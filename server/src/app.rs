@@ -120,7 +120,10 @@ impl Application {
             plant,
             cell: cell.clone(),
             settings: Arc::new(settings.clone()),
+            logins: Arc::default(),
         };
+        // The stand-in hash for unknown login names, before the first login.
+        tokio::task::spawn_blocking(http::auth::warm_up);
         if let Some(cell) = &cell {
             tokio::spawn(crate::hardware::publish::publish_status(
                 cell.snapshot(),
@@ -171,13 +174,12 @@ impl Application {
             ..
         } = self;
         let runner = state.runner.clone();
+        let limits = state.settings.http.clone();
         let router = http::router(state);
-        // The peer address decides who reads /metrics and /mtconnect without a token.
-        let result = axum::serve(
-            listener,
-            router.into_make_service_with_connect_info::<SocketAddr>(),
-        )
-        .with_graceful_shutdown(async move {
+        // The peer address (ConnectInfo) decides who reads /metrics and
+        // /mtconnect without a token; the accept loop also enforces the
+        // connection limits and the header read timeout of `[http]`.
+        let result = http::conn::serve(listener, router, limits, async move {
             shutdown.await;
             let _ = stop.send(true);
         })

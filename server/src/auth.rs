@@ -82,10 +82,13 @@ pub fn secret_hash(secret: &str) -> String {
     sha256_hex(secret.as_bytes())
 }
 
+/// Characters a password may have: at least, at most.
+pub const PASSWORD_CHARS: (usize, usize) = (8, 1024);
+
 /// An argon2id hash of the password in PHC string form (slow: call from a
 /// blocking thread).
 pub fn hash_password(password: &str) -> Result<String, AuthError> {
-    if !(8..=1024).contains(&password.chars().count()) {
+    if !(PASSWORD_CHARS.0..=PASSWORD_CHARS.1).contains(&password.chars().count()) {
         return Err(AuthError::BadPassword);
     }
     let salt =

@@ -16,6 +16,9 @@ pub struct Settings {
     pub server: ServerSettings,
     /// Where jobs, transitions, users and tokens are stored.
     pub database: DatabaseSettings,
+    /// Limits for clients on the shop LAN: connections, timeouts, WebSocket
+    /// topics, login backoff, session expiry (see `http/limits.rs`).
+    pub http: crate::http::limits::HttpLimits,
     /// Scan-to-damage steps (see `scan_settings.rs`).
     pub table: crate::scan_settings::TableSettings,
     pub merge: crate::scan_settings::MergeSettings,
@@ -212,6 +215,7 @@ impl Settings {
             });
         }
         crate::plant_settings::validate(&self.mtconnect, &self.webhooks, &self.fleet, path)?;
+        crate::http::limits::validate(&self.http, &self.server.bind, path)?;
         Ok(())
     }
 }

@@ -49,6 +49,9 @@ pub struct WebhookSettings {
     pub max_backoff_ms: u64,
     /// An attempt that has no answer after this is a failure. ms.
     pub timeout_ms: u64,
+    /// Networks (CIDR) webhook targets may be in; empty: none (see
+    /// `crate::webhooks::check_target`).
+    pub allowed_networks: Vec<IpNet>,
 }
 
 impl Default for WebhookSettings {
@@ -58,6 +61,7 @@ impl Default for WebhookSettings {
             initial_backoff_ms: 1_000,
             max_backoff_ms: 300_000,
             timeout_ms: 10_000,
+            allowed_networks: Vec::new(),
         }
     }
 }

@@ -12,15 +12,28 @@
 //! - Recorded: each delivery (with its body) and each attempt (status,
 //!   error) is a row in the store; `GET /api/v1/webhooks/{id}/deliveries`.
 //!
+//! - Confined: a target is registered only when every address its host
+//!   resolves to lies in `webhooks.allowed_networks` (empty by default), and
+//!   each attempt resolves it again, checks again and connects to that
+//!   checked address only (pinned: a DNS answer cannot change between check
+//!   and connect); redirects are not followed and no proxy is used. So an
+//!   operator token cannot make the daemon reach the cloud metadata service,
+//!   loopback services or anything else off the MES network (OWASP SSRF
+//!   prevention cheat sheet: allow-list, resolve-and-check, no redirects).
+//!   URLs with credentials are refused; the signature authenticates.
+//!
 //! Deliveries are at least once and, after a retry, may arrive out of
 //! order: order by `event.transition.id`. Deliveries stop when the daemon
 //! stops; at the next start every undelivered one with attempts left is
 //! resumed, its attempts numbered on from the record.
 
+use std::net::{IpAddr, SocketAddr};
 use std::sync::Arc;
 use std::time::Duration;
 
 use hmac::{Hmac, Mac};
+use ipnet::IpNet;
+use reqwest::Url;
 use sha2::Sha256;
 
 use crate::events::CellEvent;
@@ -73,6 +86,175 @@ fn decode_hex(s: &str) -> Option<Vec<u8>> {
         .collect()
 }
 
+/// Longest webhook URL accepted, characters.
+pub const MAX_URL_CHARS: usize = 2048;
+
+/// Host names of cloud metadata services: refused whatever they resolve to.
+const METADATA_NAMES: [&str; 6] = [
+    "metadata",
+    "metadata.google.internal",
+    "metadata.goog",
+    "instance-data",
+    "instance-data.ec2.internal",
+    "metadata.azure.internal",
+];
+
+/// Why a webhook target is refused (nothing is sent to it).
+#[derive(Debug, thiserror::Error)]
+pub enum TargetError {
+    #[error("the webhook URL has {0} characters; at most 2048 are accepted")]
+    TooLong(usize),
+    #[error("`{url}` is not a URL: {reason}")]
+    NotUrl { url: String, reason: String },
+    #[error("the webhook URL must be http:// or https:// with a host")]
+    Scheme,
+    #[error("the webhook URL carries credentials (`user:password@`); they would be stored and logged in clear: drop them and check the X-Mendcell-Signature-256 header in the receiver instead")]
+    Credentials,
+    #[error("`{0}` is a cloud metadata service name; webhooks are never sent there")]
+    MetadataName(String),
+    #[error("{host} is {addr}, which is no destination (unspecified, multicast or broadcast)")]
+    NotDestination { host: String, addr: IpAddr },
+    #[error("{host} is {addr}, outside [webhooks] allowed_networks ({allowed}); an admin adds the MES network there (config.toml) and restarts the daemon")]
+    NotAllowed {
+        host: String,
+        addr: IpAddr,
+        allowed: String,
+    },
+    #[error("no webhook target is allowed, so {host} is refused: [webhooks] allowed_networks is empty; an admin lists the MES network there (config.toml) and restarts the daemon")]
+    NothingAllowed { host: String },
+    #[error("cannot resolve {host}: {reason}; use the MES host's IP address or fix DNS")]
+    Resolve { host: String, reason: String },
+}
+
+/// The URL's syntax checked: length, scheme, host, no credentials, no
+/// metadata host name. Resolves nothing.
+pub fn parse_target(raw: &str) -> Result<Url, TargetError> {
+    let raw = raw.trim();
+    let chars = raw.chars().count();
+    if chars > MAX_URL_CHARS {
+        return Err(TargetError::TooLong(chars));
+    }
+    let url = Url::parse(raw).map_err(|e| TargetError::NotUrl {
+        url: raw.to_owned(),
+        reason: e.to_string(),
+    })?;
+    if !matches!(url.scheme(), "http" | "https") || url.host().is_none() {
+        return Err(TargetError::Scheme);
+    }
+    if !url.username().is_empty() || url.password().is_some() {
+        return Err(TargetError::Credentials);
+    }
+    if let Some(url::Host::Domain(name)) = url.host() {
+        let name = name.trim_end_matches('.').to_ascii_lowercase();
+        if METADATA_NAMES.contains(&name.as_str()) {
+            return Err(TargetError::MetadataName(name));
+        }
+    }
+    Ok(url)
+}
+
+/// Whether `addr` may be contacted: in `allowed` and a real destination.
+/// IPv4-mapped IPv6 addresses are checked as the IPv4 address they are.
+pub fn check_addr(host: &str, addr: IpAddr, allowed: &[IpNet]) -> Result<(), TargetError> {
+    let addr = addr.to_canonical();
+    let no_destination = addr.is_unspecified()
+        || addr.is_multicast()
+        || matches!(addr, IpAddr::V4(v4) if v4.is_broadcast());
+    if no_destination {
+        return Err(TargetError::NotDestination {
+            host: host.to_owned(),
+            addr,
+        });
+    }
+    if allowed.iter().any(|net| net.contains(&addr)) {
+        return Ok(());
+    }
+    let allowed = if allowed.is_empty() {
+        "empty".to_owned()
+    } else {
+        allowed
+            .iter()
+            .map(ToString::to_string)
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    Err(TargetError::NotAllowed {
+        host: host.to_owned(),
+        addr,
+        allowed,
+    })
+}
+
+/// The addresses the target's host resolves to, each checked against
+/// `allowed`; refused when any is outside (a name with one address inside
+/// and one outside could be steered to the outside one).
+pub async fn resolve_target(url: &Url, allowed: &[IpNet]) -> Result<Vec<SocketAddr>, TargetError> {
+    let port = url.port_or_known_default().unwrap_or(80);
+    let host = url.host_str().unwrap_or_default().to_owned();
+    let addrs: Vec<SocketAddr> = match url.host() {
+        Some(url::Host::Ipv4(ip)) => vec![SocketAddr::new(IpAddr::V4(ip), port)],
+        Some(url::Host::Ipv6(ip)) => vec![SocketAddr::new(IpAddr::V6(ip), port)],
+        // Nothing is allowed: refused without asking DNS about the name.
+        Some(url::Host::Domain(_)) if allowed.is_empty() => {
+            return Err(TargetError::NothingAllowed { host })
+        }
+        Some(url::Host::Domain(name)) => tokio::net::lookup_host((name, port))
+            .await
+            .map_err(|e| TargetError::Resolve {
+                host: host.clone(),
+                reason: e.to_string(),
+            })?
+            .collect(),
+        None => return Err(TargetError::Scheme),
+    };
+    if addrs.is_empty() {
+        return Err(TargetError::Resolve {
+            host,
+            reason: "no address".to_owned(),
+        });
+    }
+    for a in &addrs {
+        check_addr(&host, a.ip(), allowed)?;
+    }
+    Ok(addrs)
+}
+
+/// Checks a URL for registration: syntax, then every address it resolves to.
+pub async fn check_target(raw: &str, allowed: &[IpNet]) -> Result<Url, TargetError> {
+    let url = parse_target(raw)?;
+    resolve_target(&url, allowed).await?;
+    Ok(url)
+}
+
+/// `url` with a password (from rows stored before credentials were
+/// refused) replaced by `<redacted>`, for lists and logs.
+pub fn redact_credentials(url: &str) -> String {
+    match Url::parse(url) {
+        Ok(mut u) if u.password().is_some() => {
+            let _ = u.set_password(Some("redacted"));
+            u.to_string()
+        }
+        _ => url.to_owned(),
+    }
+}
+
+/// A client for one attempt: no redirects, no proxy, the host pinned to
+/// the checked address.
+fn pinned_client(
+    url: &Url,
+    addr: SocketAddr,
+    timeout: Duration,
+) -> reqwest::Result<reqwest::Client> {
+    let mut builder = reqwest::Client::builder()
+        .redirect(reqwest::redirect::Policy::none())
+        .no_proxy()
+        .timeout(timeout);
+    if let Some(url::Host::Domain(name)) = url.host() {
+        builder = builder.resolve(name, addr);
+    }
+    builder.build()
+}
+
 /// The type name of an event and the job it concerns, if it is deliverable.
 fn deliverable(event: &CellEvent) -> Option<(&'static str, Option<i64>)> {
     match event {
@@ -91,7 +273,6 @@ fn deliverable(event: &CellEvent) -> Option<(&'static str, Option<i64>)> {
 pub struct Webhooks {
     store: Store,
     settings: WebhookSettings,
-    client: reqwest::Client,
     metrics: Arc<Metrics>,
     /// The cell's MTConnect uuid, so a plant MES can tell cells apart.
     cell: String,
@@ -110,7 +291,6 @@ impl Webhooks {
         Webhooks {
             store,
             settings,
-            client: reqwest::Client::new(),
             metrics,
             cell,
             stopping,
@@ -247,10 +427,50 @@ impl Webhooks {
             if *self.stopping.borrow() {
                 return;
             }
-            let request = self
-                .client
-                .post(&hook.url)
-                .timeout(Duration::from_millis(self.settings.timeout_ms))
+            let target = match parse_target(&hook.url) {
+                Ok(url) => resolve_target(&url, &self.settings.allowed_networks)
+                    .await
+                    .map(|addrs| (url, addrs[0])),
+                Err(e) => Err(e),
+            };
+            let (url, addr) = match target {
+                Ok(t) => t,
+                Err(e) => {
+                    // Refused before anything is sent: no retry, the
+                    // configuration has to change first.
+                    let error = format!("not sent: {e}");
+                    tracing::warn!(
+                        webhook = hook.id,
+                        delivery = delivery_id,
+                        "webhook delivery refused: {e}"
+                    );
+                    if let Err(e) = self
+                        .store
+                        .add_attempt(delivery_id, i64::from(attempt), None, &error, false)
+                        .await
+                    {
+                        tracing::error!(
+                            webhook = hook.id,
+                            delivery = delivery_id,
+                            "cannot record a webhook attempt: {e}"
+                        );
+                    }
+                    self.metrics
+                        .webhook_given_up
+                        .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    return;
+                }
+            };
+            let timeout = Duration::from_millis(self.settings.timeout_ms);
+            let client = match pinned_client(&url, addr, timeout) {
+                Ok(c) => c,
+                Err(e) => {
+                    tracing::error!(webhook = hook.id, "cannot build the webhook client: {e}");
+                    return;
+                }
+            };
+            let request = client
+                .post(url)
                 .header(reqwest::header::CONTENT_TYPE, "application/json")
                 .header(
                     reqwest::header::USER_AGENT,
@@ -277,7 +497,7 @@ impl Webhooks {
                     format!("the receiver answered {}", r.status()),
                     false,
                 ),
-                Err(e) => (None, format!("no answer: {e}"), false),
+                Err(e) => (None, format!("no answer: {}", e.without_url()), false),
             };
             if let Err(e) = self
                 .store
@@ -303,7 +523,7 @@ impl Webhooks {
                 self.metrics
                     .webhook_given_up
                     .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                tracing::warn!(webhook = hook.id, delivery = delivery_id, url = %hook.url,
+                tracing::warn!(webhook = hook.id, delivery = delivery_id, url = %redact_credentials(&hook.url),
                     "webhook delivery given up after {max} attempts: {error}");
                 return;
             }
@@ -325,6 +545,65 @@ impl Webhooks {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn targets_are_checked_by_syntax_and_by_address() {
+        assert!(matches!(
+            parse_target("http://u:p@10.0.0.1/"),
+            Err(TargetError::Credentials)
+        ));
+        assert!(matches!(
+            parse_target("http://u@10.0.0.1/"),
+            Err(TargetError::Credentials)
+        ));
+        assert!(matches!(
+            parse_target("http://METADATA.google.internal./x"),
+            Err(TargetError::MetadataName(_))
+        ));
+        assert!(matches!(
+            parse_target("ftp://10.0.0.1/"),
+            Err(TargetError::Scheme)
+        ));
+        assert!(matches!(
+            parse_target(&format!("http://10.0.0.1/{}", "a".repeat(2100))),
+            Err(TargetError::TooLong(_))
+        ));
+        // The URL parser normalises decimal, hex and octal IPv4 forms.
+        let url = parse_target("http://2852039166/").unwrap();
+        assert_eq!(url.host_str(), Some("169.254.169.254"));
+        let lan: Vec<IpNet> = vec!["10.20.0.0/16".parse().unwrap()];
+        assert!(check_addr("h", "10.20.1.2".parse().unwrap(), &lan).is_ok());
+        for refused in [
+            "169.254.169.254",
+            "127.0.0.1",
+            "10.21.0.1",
+            "fe80::1",
+            "::ffff:169.254.169.254",
+        ] {
+            assert!(
+                check_addr("h", refused.parse().unwrap(), &lan).is_err(),
+                "{refused}"
+            );
+        }
+        assert!(
+            check_addr("h", "::ffff:10.20.1.2".parse().unwrap(), &lan).is_ok(),
+            "a mapped address is the IPv4 address it maps"
+        );
+        let all: Vec<IpNet> = vec!["0.0.0.0/0".parse().unwrap(), "::/0".parse().unwrap()];
+        for never in ["0.0.0.0", "::", "255.255.255.255", "224.0.0.1"] {
+            assert!(
+                matches!(
+                    check_addr("h", never.parse().unwrap(), &all),
+                    Err(TargetError::NotDestination { .. })
+                ),
+                "{never}"
+            );
+        }
+        assert_eq!(
+            redact_credentials("http://mes:hunter2@10.0.0.1/hook"),
+            "http://mes:redacted@10.0.0.1/hook"
+        );
+    }
 
     #[test]
     fn signatures_match_the_rfc_4231_vector_and_verify() {

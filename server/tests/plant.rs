@@ -704,6 +704,8 @@ async fn webhooks_are_signed_retried_and_recorded() {
     let app = spawn(dir.path(), Arc::new(ScriptedExecutor::new()), |s| {
         s.webhooks.initial_backoff_ms = 20;
         s.webhooks.max_backoff_ms = 40;
+        // The receiver is on loopback: allow-listed for this test only.
+        s.webhooks.allowed_networks = vec!["127.0.0.0/8".parse().unwrap()];
     })
     .await;
     let register = |token: &str, body: Value| {
@@ -1225,6 +1227,8 @@ async fn undelivered_webhooks_resume_after_a_restart_and_stop_with_the_daemon() 
         s.webhooks.initial_backoff_ms = 10;
         s.webhooks.max_backoff_ms = 10;
         s.webhooks.max_attempts = 100;
+        // The receiver is on loopback: allow-listed for this test only.
+        s.webhooks.allowed_networks = vec!["127.0.0.0/8".parse().unwrap()];
     };
     let app = spawn(dir.path(), Arc::new(ScriptedExecutor::new()), tweak).await;
     let r = app

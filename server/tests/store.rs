@@ -212,9 +212,16 @@ async fn users_tokens_and_sessions_are_found_by_hash() {
             Some(("mes".into(), "viewer".into()))
         );
         assert_eq!(store.token(&"e".repeat(64)).await.unwrap(), None);
-        store.add_session(&"d".repeat(64), "ana").await.unwrap();
+        store
+            .add_session(&"d".repeat(64), "ana", 1_000)
+            .await
+            .unwrap();
+        let expiry = mendcell::store::sessions::SessionExpiry {
+            idle_s: 60,
+            max_s: 600,
+        };
         assert_eq!(
-            store.session(&"d".repeat(64)).await.unwrap(),
+            store.session(&"d".repeat(64), 1_030, expiry).await.unwrap(),
             Some(("ana".into(), "operator".into()))
         );
         store.close().await;

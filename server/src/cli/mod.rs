@@ -10,6 +10,7 @@ pub mod serve;
 pub mod sim;
 pub mod synth;
 pub mod toolpath;
+pub mod user;
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -179,6 +180,23 @@ pub enum UserCommand {
         #[arg(long, value_name = "DIR")]
         data_dir: Option<PathBuf>,
     },
+    /// Remove a user and end their sessions.
+    Remove {
+        #[arg(long, value_name = "NAME")]
+        name: String,
+        /// Directory with the database (default: server.data_dir).
+        #[arg(long, value_name = "DIR")]
+        data_dir: Option<PathBuf>,
+    },
+    /// Set a user's password (the first line of stdin, 8 to 1024
+    /// characters) and end their sessions.
+    Passwd {
+        #[arg(long, value_name = "NAME")]
+        name: String,
+        /// Directory with the database (default: server.data_dir).
+        #[arg(long, value_name = "DIR")]
+        data_dir: Option<PathBuf>,
+    },
 }
 
 fn report(what: &str, result: anyhow::Result<()>) -> ExitCode {
@@ -230,18 +248,29 @@ pub fn main() -> ExitCode {
             let result = serve::token_create(settings, &role, &name, data_dir, &mut out);
             report("token create", result)
         }
-        Command::User { command } => {
-            let UserCommand::Add {
+        Command::User { command } => match command {
+            UserCommand::Add {
                 role,
                 name,
                 data_dir,
-            } = command;
-            let mut stdin = std::io::stdin().lock();
-            report(
-                "user add",
-                serve::user_add(settings, &role, &name, data_dir, &mut stdin),
-            )
-        }
+            } => {
+                let mut stdin = std::io::stdin().lock();
+                report(
+                    "user add",
+                    serve::user_add(settings, &role, &name, data_dir, &mut stdin),
+                )
+            }
+            UserCommand::Remove { name, data_dir } => {
+                report("user remove", user::user_remove(settings, &name, data_dir))
+            }
+            UserCommand::Passwd { name, data_dir } => {
+                let mut stdin = std::io::stdin().lock();
+                report(
+                    "user passwd",
+                    user::user_passwd(settings, &name, data_dir, &mut stdin),
+                )
+            }
+        },
         Command::Repair {
             nominal,
             scan,

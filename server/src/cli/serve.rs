@@ -13,7 +13,11 @@ use crate::executor::CellExecutor;
 use crate::hardware::runtime::CellRuntime;
 use crate::store::Store;
 
-fn apply_overrides(settings: &mut Settings, bind: Option<String>, data_dir: Option<PathBuf>) {
+pub(crate) fn apply_overrides(
+    settings: &mut Settings,
+    bind: Option<String>,
+    data_dir: Option<PathBuf>,
+) {
     if let Some(bind) = bind {
         settings.server.bind = bind;
     }
@@ -22,7 +26,7 @@ fn apply_overrides(settings: &mut Settings, bind: Option<String>, data_dir: Opti
     }
 }
 
-fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+pub(crate) fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -106,7 +110,7 @@ pub fn serve(
     })
 }
 
-async fn open_store(settings: &Settings) -> anyhow::Result<Store> {
+pub(crate) async fn open_store(settings: &Settings) -> anyhow::Result<Store> {
     std::fs::create_dir_all(&settings.server.data_dir).with_context(|| {
         format!(
             "cannot create the data directory {}",

@@ -20,13 +20,14 @@ use axum::Json;
 use serde::{Deserialize, Serialize};
 
 use super::{ApiError, AppState, Caller, ErrorBody};
-use crate::auth::{hash_password, new_secret, Role};
+use crate::auth::{hash_password, new_secret, Role, PASSWORD_CHARS};
 use crate::store::TokenRecord;
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewToken {
     /// Who uses it, e.g. `mes-line-3`.
+    #[schema(min_length = 1, max_length = 100)]
     pub name: String,
     /// `viewer`, `operator` or `admin`.
     pub role: String,
@@ -122,10 +123,36 @@ pub async fn delete_token(
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewUser {
+    #[schema(min_length = 1, max_length = 100)]
     pub name: String,
+    /// `viewer`, `operator` or `admin`.
     pub role: String,
-    /// At least 8 characters.
+    /// 8 to 1024 characters.
+    #[schema(min_length = 8, max_length = 1024)]
     pub password: String,
+}
+
+/// `PUT /api/v1/admin/users/{name}/password`.
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewPassword {
+    /// 8 to 1024 characters.
+    #[schema(min_length = 8, max_length = 1024)]
+    pub password: String,
+}
+
+/// The argon2 hash of a password of allowed length (422 otherwise).
+async fn hash_checked(password: String) -> Result<String, ApiError> {
+    let (min, max) = PASSWORD_CHARS;
+    if !(min..=max).contains(&password.chars().count()) {
+        return Err(ApiError::invalid(format!(
+            "the password needs {min} to {max} characters"
+        )));
+    }
+    tokio::task::spawn_blocking(move || hash_password(&password))
+        .await
+        .map_err(|e| ApiError::internal(&e))?
+        .map_err(|e| ApiError::internal(&e))
 }
 
 #[derive(Debug, Serialize, utoipa::ToSchema)]
@@ -171,16 +198,7 @@ pub async fn create_user(
     let Json(req) = body.map_err(|e| ApiError::invalid(e.body_text()))?;
     check_name(&req.name)?;
     let role = parse_role(&req.role)?;
-    if req.password.chars().count() < 8 {
-        return Err(ApiError::invalid(
-            "the password needs at least 8 characters",
-        ));
-    }
-    let password = req.password;
-    let hash = tokio::task::spawn_blocking(move || hash_password(&password))
-        .await
-        .map_err(|e| ApiError::internal(&e))?
-        .map_err(|e| ApiError::internal(&e))?;
+    let hash = hash_checked(req.password).await?;
     let store = state.runner.store();
     store.add_user(&req.name, role.as_str(), &hash).await?;
     tracing::info!(by = %caller.who, name = %req.name, role = role.as_str(), "user created");
@@ -192,6 +210,52 @@ pub async fn create_user(
             created_at: crate::store::now(),
         }),
     ))
+}
+
+/// Removes a dashboard user and ends their sessions. Their name stays in
+/// the transitions they wrote.
+#[utoipa::path(delete, path = "/api/v1/admin/users/{name}", tag = "admin",
+    params(("name" = String, Path, description = "user name")),
+    responses((status = 204, description = "removed"), (status = 401, body = ErrorBody),
+        (status = 403, body = ErrorBody), (status = 404, body = ErrorBody)))]
+pub async fn delete_user(
+    State(state): State<AppState>,
+    caller: Caller,
+    name: Result<Path<String>, PathRejection>,
+) -> Result<StatusCode, ApiError> {
+    caller.require(Role::Admin)?;
+    let Path(name) = name.map_err(|e| ApiError::not_found(e.body_text()))?;
+    if state.runner.store().remove_user(&name).await? {
+        tracing::info!(by = %caller.who, name = %name, "user removed");
+        Ok(StatusCode::NO_CONTENT)
+    } else {
+        Err(ApiError::not_found(format!("no user named `{name}`")))
+    }
+}
+
+/// Sets a dashboard user's password and ends their sessions.
+#[utoipa::path(put, path = "/api/v1/admin/users/{name}/password", tag = "admin",
+    params(("name" = String, Path, description = "user name")),
+    request_body = NewPassword,
+    responses((status = 204, description = "changed; the user's sessions ended"),
+        (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
+        (status = 404, body = ErrorBody), (status = 422, body = ErrorBody)))]
+pub async fn set_password(
+    State(state): State<AppState>,
+    caller: Caller,
+    name: Result<Path<String>, PathRejection>,
+    body: Result<Json<NewPassword>, JsonRejection>,
+) -> Result<StatusCode, ApiError> {
+    caller.require(Role::Admin)?;
+    let Path(name) = name.map_err(|e| ApiError::not_found(e.body_text()))?;
+    let Json(req) = body.map_err(|e| ApiError::invalid(e.body_text()))?;
+    let hash = hash_checked(req.password).await?;
+    if state.runner.store().set_password(&name, &hash).await? {
+        tracing::info!(by = %caller.who, name = %name, "password changed");
+        Ok(StatusCode::NO_CONTENT)
+    } else {
+        Err(ApiError::not_found(format!("no user named `{name}`")))
+    }
 }
 
 /// What replaces a secret in the configuration the API shows.

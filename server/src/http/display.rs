@@ -56,6 +56,7 @@ const RAPID_MM_PER_MIN: f64 = 5000.0;
 
 /// Query of the display endpoint.
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct DisplayQuery {
     /// Most points sent for a cloud (1 to 2 000 000, default 150 000).
     pub max_points: Option<usize>,

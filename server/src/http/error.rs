@@ -17,7 +17,8 @@ pub struct ErrorBody {
 #[derive(Debug, Serialize, utoipa::ToSchema)]
 pub struct ErrorDetail {
     /// Stable, machine-readable: `not_found`, `conflict`, `unauthorized`,
-    /// `forbidden`, `too_large`, `invalid_input`, `bad_request`, `internal`.
+    /// `forbidden`, `too_large`, `invalid_input`, `bad_request`,
+    /// `too_many_requests`, `internal`.
     pub code: String,
     /// What went wrong and what to do, for people.
     pub message: String,
@@ -29,6 +30,8 @@ pub struct ApiError {
     pub status: StatusCode,
     pub code: &'static str,
     pub message: String,
+    /// `Retry-After` seconds (429 only).
+    pub retry_after_s: Option<u64>,
 }
 
 impl ApiError {
@@ -37,6 +40,7 @@ impl ApiError {
             status,
             code,
             message: message.into(),
+            retry_after_s: None,
         }
     }
     pub fn conflict(message: impl Into<String>) -> ApiError {
@@ -60,15 +64,41 @@ impl ApiError {
     pub fn too_large(message: impl Into<String>) -> ApiError {
         ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "too_large", message)
     }
-    /// A server-side failure: logged here, answered without internals.
+    /// A server-side failure: logged here with a new request id, answered
+    /// with that id and no internals (paths, SQL, driver messages stay in
+    /// the daemon's log, where an admin finds them by the id).
     pub fn internal(e: &dyn std::fmt::Display) -> ApiError {
-        tracing::error!("request failed: {e}");
+        let id = request_id();
+        tracing::error!(request_id = %id, "request failed: {e}");
         ApiError::new(
             StatusCode::INTERNAL_SERVER_ERROR,
             "internal",
-            format!("the daemon could not complete the request: {e}"),
+            format!(
+                "the daemon could not complete the request (request id {id}); \
+                 an admin finds the cause in the daemon's log under this id"
+            ),
         )
     }
+    /// 429 with the seconds to wait (answered as `Retry-After`).
+    pub fn too_many(message: impl Into<String>, retry_after_s: u64) -> ApiError {
+        let mut e = ApiError::new(StatusCode::TOO_MANY_REQUESTS, "too_many_requests", message);
+        e.retry_after_s = Some(retry_after_s.max(1));
+        e
+    }
+}
+
+/// A short random id that ties an answer to its log line.
+fn request_id() -> String {
+    let mut bytes = [0u8; 8];
+    if getrandom::fill(&mut bytes).is_err() {
+        // Still unique enough to find in a log: the time in nanoseconds.
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0);
+        return format!("t{nanos:x}");
+    }
+    crate::artifacts::hex(&bytes)
 }
 
 impl IntoResponse for ApiError {
@@ -79,7 +109,13 @@ impl IntoResponse for ApiError {
                 message: self.message,
             },
         };
-        (self.status, Json(body)).into_response()
+        let mut response = (self.status, Json(body)).into_response();
+        if let Some(s) = self.retry_after_s {
+            response
+                .headers_mut()
+                .insert(axum::http::header::RETRY_AFTER, s.into());
+        }
+        response
     }
 }
 

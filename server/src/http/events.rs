@@ -6,6 +6,12 @@
 //! events published after the acknowledgement are delivered. A client that
 //! falls more than the channel's capacity behind is closed (code 4000,
 //! "lagged"), so it can never hold back the cell or other clients.
+//!
+//! Bounded: a socket follows at most `http.max_topics_per_socket` topics (a
+//! subscription beyond is refused with an error message and changes
+//! nothing) and a client message larger than `http.max_ws_message_bytes`
+//! closes the socket (1009), so no client can make the daemon hold more
+//! than a few kilobytes for it.
 
 use std::collections::BTreeSet;
 
@@ -22,6 +28,7 @@ use crate::auth::Role;
 use crate::events::valid_topic;
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct EventsQuery {
     /// Comma-separated topics: `jobs`, `job:<id>`, `cell`, `position`.
     pub topics: Option<String>,
@@ -39,7 +46,10 @@ struct ClientMessage {
 /// Opens the live event feed (WebSocket upgrade).
 #[utoipa::path(get, path = "/api/v1/events", tag = "cell", params(EventsQuery),
     responses((status = 101, description = "WebSocket: typed JSON events (CellEvent)"),
-        (status = 401, body = ErrorBody), (status = 422, description = "unknown topic", body = ErrorBody)))]
+        (status = 400, description = "not a WebSocket upgrade", body = ErrorBody),
+        (status = 401, body = ErrorBody),
+        (status = 403, description = "a session cookie from a page of another site (Origin)", body = ErrorBody),
+        (status = 422, description = "unknown topic, or more than http.max_topics_per_socket", body = ErrorBody)))]
 pub async fn events(
     State(state): State<AppState>,
     caller: Caller,
@@ -48,13 +58,11 @@ pub async fn events(
 ) -> Result<Response, ApiError> {
     caller.require(Role::Viewer)?;
     let Query(q) = query.map_err(|e| ApiError::invalid(e.body_text()))?;
-    let topics = parse_topics(
-        q.topics
-            .unwrap_or_default()
-            .split(',')
-            .filter(|t| !t.is_empty()),
-    )
-    .map_err(ApiError::invalid)?;
+    let max_topics = state.settings.http.max_topics_per_socket;
+    let raw = q.topics.unwrap_or_default();
+    let topics = parse_topics(raw.split(',').filter(|t| !t.is_empty()), max_topics)
+        .map_err(ApiError::invalid)?;
+    let max_message = state.settings.http.max_ws_message_bytes;
     let ws = ws.map_err(|e| {
         ApiError::bad_request(format!(
             "{}; connect with a WebSocket client",
@@ -65,24 +73,39 @@ pub async fn events(
     let rx = state.events.subscribe();
     let stopping = state.stopping.clone();
     let counted = state.plant.metrics.ws_client();
-    Ok(ws.on_upgrade(move |socket| async move {
-        let _counted = counted;
-        feed(socket, topics, rx, stopping).await
-    }))
+    Ok(ws
+        .max_message_size(max_message)
+        .max_frame_size(max_message)
+        .on_upgrade(move |socket| async move {
+            let _counted = counted;
+            feed(socket, topics, rx, stopping, max_topics).await
+        }))
 }
 
-fn parse_topics<'a>(topics: impl Iterator<Item = &'a str>) -> Result<BTreeSet<String>, String> {
-    topics
+fn parse_topics<'a>(
+    topics: impl Iterator<Item = &'a str>,
+    max: usize,
+) -> Result<BTreeSet<String>, String> {
+    let too_many = || format!("at most {max} topics per socket (http.max_topics_per_socket)");
+    let mut topics = topics.peekable();
+    let parsed = topics
+        .by_ref()
+        .take(max)
         .map(|t| {
             if valid_topic(t) {
                 Ok(t.to_owned())
             } else {
                 Err(format!(
-                    "unknown topic `{t}`; use jobs, job:<id>, cell or position"
+                    "unknown topic `{}`; use jobs, job:<id>, cell or position",
+                    t.chars().take(40).collect::<String>()
                 ))
             }
         })
-        .collect()
+        .collect::<Result<BTreeSet<String>, String>>()?;
+    if topics.peek().is_some() {
+        return Err(too_many());
+    }
+    Ok(parsed)
 }
 
 async fn send_json(socket: &mut WebSocket, value: &impl serde::Serialize) -> bool {
@@ -97,6 +120,7 @@ async fn feed(
     mut topics: BTreeSet<String>,
     mut rx: tokio::sync::broadcast::Receiver<crate::events::CellEvent>,
     mut stopping: tokio::sync::watch::Receiver<bool>,
+    max_topics: usize,
 ) {
     let ack =
         |topics: &BTreeSet<String>| serde_json::json!({"type": "subscribed", "topics": topics});
@@ -108,12 +132,20 @@ async fn feed(
             msg = socket.recv() => match msg {
                 Some(Ok(Message::Text(text))) => {
                     let reply = match serde_json::from_str::<ClientMessage>(&text) {
-                        Ok(m) => match (parse_topics(m.subscribe.iter().map(String::as_str)),
-                                        parse_topics(m.unsubscribe.iter().map(String::as_str))) {
+                        Ok(m) => match (parse_topics(m.subscribe.iter().map(String::as_str), max_topics),
+                                        parse_topics(m.unsubscribe.iter().map(String::as_str), max_topics)) {
                             (Ok(add), Ok(remove)) => {
-                                topics.extend(add);
-                                topics.retain(|t| !remove.contains(t));
-                                ack(&topics)
+                                let mut next = topics.clone();
+                                next.extend(add);
+                                next.retain(|t| !remove.contains(t));
+                                if next.len() > max_topics {
+                                    error_json(&format!(
+                                        "at most {max_topics} topics per socket (http.max_topics_per_socket); unsubscribe some first"
+                                    ))
+                                } else {
+                                    topics = next;
+                                    ack(&topics)
+                                }
                             }
                             (Err(e), _) | (_, Err(e)) => error_json(&e),
                         },

@@ -13,6 +13,7 @@ use crate::auth::Role;
 use crate::store::JobRecord;
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct FleetQuery {
     /// Only this cell's jobs.
     pub cell: Option<String>,

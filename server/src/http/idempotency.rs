@@ -39,6 +39,40 @@ pub fn key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
     Ok(Some(text.to_owned()))
 }
 
+/// The fingerprint of a create request: name, parameters and STL.
+fn fingerprint(name: &str, parameters: &serde_json::Value, nominal_sha256: &str) -> String {
+    crate::artifacts::sha256_hex(format!("{name}\u{0}{parameters}\u{0}{nominal_sha256}").as_bytes())
+}
+
+fn reused(key: &str) -> ApiError {
+    ApiError::invalid(format!(
+        "Idempotency-Key `{key}` was already used for a different job request; \
+         use a new key for a new job"
+    ))
+}
+
+/// 422 when `key` was used before by this caller for another request.
+pub async fn refuse_reuse(
+    state: &AppState,
+    caller: &Caller,
+    key: &str,
+    name: &str,
+    parameters: &serde_json::Value,
+    nominal_sha256: &str,
+) -> Result<(), ApiError> {
+    let fingerprint = fingerprint(name, parameters, nominal_sha256);
+    match state
+        .runner
+        .store()
+        .idempotent_job(&caller.who, key, &fingerprint)
+        .await
+    {
+        Ok(_) => Ok(()),
+        Err(StoreError::Duplicate { .. }) => Err(reused(key)),
+        Err(other) => Err(other.into()),
+    }
+}
+
 /// Creates the job once per (caller, key).
 pub async fn create(
     state: &AppState,
@@ -48,19 +82,14 @@ pub async fn create(
     parameters: &serde_json::Value,
     nominal: &ArtifactRef,
 ) -> Result<(StatusCode, Json<JobDetail>), ApiError> {
-    let fingerprint = crate::artifacts::sha256_hex(
-        format!("{name}\u{0}{parameters}\u{0}{}", nominal.sha256).as_bytes(),
-    );
+    let fingerprint = fingerprint(name, parameters, &nominal.sha256);
     let runner = &state.runner;
     let outcome = runner
         .store()
         .create_job_idempotent(key, &fingerprint, name, parameters, &caller.who, nominal)
         .await
         .map_err(|e| match e {
-            StoreError::Duplicate { .. } => ApiError::invalid(format!(
-                "Idempotency-Key `{key}` was already used for a different job request; \
-                 use a new key for a new job"
-            )),
+            StoreError::Duplicate { .. } => reused(key),
             other => other.into(),
         })?;
     match outcome {

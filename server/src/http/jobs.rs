@@ -143,9 +143,24 @@ pub async fn create_job(
     let checked = {
         let file_name = file_name.clone();
         tokio::task::spawn_blocking(move || {
-            mend_geometry::io::parse_stl(&bytes, &file_name, tol)
-                .map(|_| bytes)
-                .map_err(|e| e.to_string())
+            let stl =
+                mend_geometry::io::parse_stl(&bytes, &file_name, tol).map_err(|e| e.to_string())?;
+            // The check `mendcell repair` makes of a nominal: a part must
+            // bound a volume, or alignment and the cut fail much later.
+            let t = stl.mesh.topology();
+            if !t.is_watertight() {
+                return Err(format!(
+                    "{file_name}: the nominal is not a closed, consistently oriented solid \
+                     ({} triangles; {} boundary, {} non-manifold, {} misoriented edges, {} degenerate triangles); \
+                     repair it in CAD or raise io.stl_weld_tolerance_mm if it only has slits",
+                    stl.mesh.triangles.len(),
+                    t.boundary_edges,
+                    t.non_manifold_edges,
+                    t.misoriented_edges,
+                    t.degenerate_triangles
+                ));
+            }
+            Ok(bytes)
         })
         .await
         .map_err(|e| ApiError::internal(&e))?
@@ -153,6 +168,19 @@ pub async fn create_job(
     let bytes =
         checked.map_err(|msg| ApiError::invalid(format!("the nominal STL is not valid: {msg}")))?;
     let runner = &state.runner;
+    if let Some(key) = &idempotency_key {
+        // A key reused for another request is refused before the blob is
+        // written, so a refused request leaves nothing on disk.
+        super::idempotency::refuse_reuse(
+            &state,
+            &caller,
+            key,
+            &name,
+            &parameters,
+            &crate::artifacts::sha256_hex(&bytes),
+        )
+        .await?;
+    }
     let nominal = runner
         .artifacts()
         .put_async("nominal".into(), "nominal.stl".into(), bytes)
@@ -184,6 +212,7 @@ pub async fn job_parameters(
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct ListQuery {
     /// A state name (`running`, `failed`, …) or a full state (`running:scan`).
     pub state: Option<String>,
@@ -274,7 +303,8 @@ pub struct ActionRequest {
     responses((status = 200, description = "applied", body = JobDetail),
         (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
         (status = 404, description = "unknown job or action", body = ErrorBody),
-        (status = 409, description = "the job's state does not allow the action", body = ErrorBody)))]
+        (status = 409, description = "the job's state does not allow the action, or the cell's e-stop is latched", body = ErrorBody),
+        (status = 422, description = "the body is not JSON like {\"why\": \"...\"}", body = ErrorBody)))]
 pub async fn job_action(
     State(state): State<AppState>,
     caller: Caller,
@@ -307,6 +337,16 @@ pub async fn job_action(
             ))
         })?
     };
+    if matches!(event, Event::Start | Event::Resume | Event::Retry) {
+        if let Some(cell) = &state.cell {
+            if cell.snapshot().borrow().estop {
+                return Err(ApiError::conflict(format!(
+                    "the cell's e-stop is latched: nothing can {action} until an operator resets it \
+                     (POST /api/v1/cell/reset or the dashboard's Reset button)"
+                )));
+            }
+        }
+    }
     let why = req.why.unwrap_or_else(|| format!("{action} requested"));
     state.runner.apply(id, event, &caller.who, &why).await?;
     Ok(Json(detail(&state, id).await?))

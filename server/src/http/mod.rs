@@ -4,14 +4,16 @@
 //! `{"error": {"code": "...", "message": "..."}}`.
 
 mod admin;
-mod auth;
+pub mod auth;
 mod calibration;
+pub mod conn;
 mod display;
 mod error;
 mod events;
 mod fleet;
 mod idempotency;
 mod jobs;
+pub mod limits;
 pub mod metrics;
 pub mod mtconnect;
 pub mod openapi;
@@ -51,6 +53,8 @@ pub struct AppState {
     /// The configuration the daemon started with (file, defaults and
     /// command-line overrides), for `GET /api/v1/admin/config`.
     pub settings: Arc<crate::config::Settings>,
+    /// Failed logins and the waits they earned.
+    pub logins: Arc<auth::LoginGuard>,
 }
 
 /// Every route: method, path, handler. The router is built from this table
@@ -60,6 +64,7 @@ fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
         ("GET", "/healthz", get(healthz)),
         ("GET", "/api/v1/openapi.json", get(openapi_json)),
         ("POST", "/api/v1/login", post(auth::login)),
+        ("POST", "/api/v1/logout", post(auth::logout)),
         ("GET", "/api/v1/jobs", get(jobs::list_jobs)),
         ("POST", "/api/v1/jobs", post(jobs::create_job)),
         ("GET", "/api/v1/job-parameters", get(jobs::job_parameters)),
@@ -93,6 +98,16 @@ fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
         ),
         ("GET", "/api/v1/admin/users", get(admin::list_users)),
         ("POST", "/api/v1/admin/users", post(admin::create_user)),
+        (
+            "DELETE",
+            "/api/v1/admin/users/{name}",
+            delete(admin::delete_user),
+        ),
+        (
+            "PUT",
+            "/api/v1/admin/users/{name}/password",
+            axum::routing::put(admin::set_password),
+        ),
         ("GET", "/api/v1/admin/config", get(admin::get_config)),
         (
             "POST",
@@ -144,9 +159,13 @@ fn route_table() -> Vec<(&'static str, &'static str, MethodRouter<AppState>)> {
     ]
 }
 
-/// (method, path) of every route.
-pub fn routes() -> Vec<(&'static str, &'static str)> {
-    route_table().into_iter().map(|(m, p, _)| (m, p)).collect()
+/// (method, path) of every route, the path as OpenAPI writes it (a
+/// wildcard segment `{*path}` is the parameter `{path}`).
+pub fn routes() -> Vec<(&'static str, String)> {
+    route_table()
+        .into_iter()
+        .map(|(m, p, _)| (m, p.replace("{*", "{")))
+        .collect()
 }
 
 /// The application's router.
@@ -155,9 +174,20 @@ pub fn router(state: AppState) -> Router {
     for (_, path, handler) in route_table() {
         router = router.route(path, handler);
     }
+    let limits = &state.settings.http;
     let mut router = router
         .fallback(|| async { ApiError::not_found("no such route; see /api/v1/openapi.json") })
-        .layer(DefaultBodyLimit::max(state.max_upload_bytes));
+        .layer(DefaultBodyLimit::max(state.max_upload_bytes))
+        // A body that trickles in slower than this fails its read (the
+        // handler answers 400), and a handler that has not answered in
+        // time answers 408: a slow client cannot hold a request open.
+        .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(
+            std::time::Duration::from_millis(limits.body_read_timeout_ms),
+        ))
+        .layer(tower_http::timeout::TimeoutLayer::with_status_code(
+            axum::http::StatusCode::REQUEST_TIMEOUT,
+            std::time::Duration::from_millis(limits.request_timeout_ms),
+        ));
     if !state.cors_origins.is_empty() {
         let origins: Vec<axum::http::HeaderValue> = state
             .cors_origins
@@ -178,14 +208,14 @@ pub fn router(state: AppState) -> Router {
 }
 
 /// Liveness: answers without authentication.
-#[utoipa::path(get, path = "/healthz", tag = "cell",
+#[utoipa::path(get, path = "/healthz", tag = "cell", security(()),
     responses((status = 200, description = "the daemon is up", body = Object)))]
 pub async fn healthz() -> Json<serde_json::Value> {
     Json(serde_json::json!({ "status": "ok", "version": env!("CARGO_PKG_VERSION") }))
 }
 
 /// This document.
-#[utoipa::path(get, path = "/api/v1/openapi.json", tag = "cell",
+#[utoipa::path(get, path = "/api/v1/openapi.json", tag = "cell", security(()),
     responses((status = 200, description = "the OpenAPI 3 document", body = Object)))]
 pub async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
     Json(openapi::document())

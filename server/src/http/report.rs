@@ -326,6 +326,7 @@ pub fn html(report: &JobReport) -> String {
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct ReportQuery {
     /// `json` (default) or `html` (a printable page).
     pub format: Option<String>,

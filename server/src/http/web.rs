@@ -7,10 +7,20 @@
 //! build time) and `Cache-Control: no-cache`, so a browser revalidates and
 //! gets `304 Not Modified` while the binary is unchanged, and never runs a
 //! stale dashboard against a newer daemon after an upgrade.
+//!
+//! Every answer also carries `Content-Security-Policy` (scripts, styles,
+//! connections only from the daemon itself; the page's one inline script,
+//! the import map, allowed by its hash; no framing), `X-Frame-Options:
+//! DENY` and `X-Content-Type-Options: nosniff`: a page of another site can
+//! neither frame the dashboard (clickjacking the e-stop or approve buttons)
+//! nor run script in it.
+
+use std::sync::OnceLock;
 
 use axum::extract::Path;
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
+use sha2::{Digest, Sha256};
 
 use super::ApiError;
 
@@ -57,6 +67,69 @@ pub fn content_type(path: &str) -> &'static str {
     }
 }
 
+/// The `sha256-…` CSP source of each inline `<script>` of index.html
+/// (CSP Level 3 §2.3.1 hash-source: base64 of the SHA-256 of the text).
+fn inline_script_hashes() -> Vec<String> {
+    let Some(index) = file("index.html") else {
+        return Vec::new();
+    };
+    let text = String::from_utf8_lossy(index.bytes);
+    let mut hashes = Vec::new();
+    let mut rest = text.as_ref();
+    while let Some(start) = rest.find("<script") {
+        rest = &rest[start..];
+        let Some(open_end) = rest.find('>') else {
+            break;
+        };
+        let open = &rest[..open_end];
+        let body_start = open_end + 1;
+        let Some(close) = rest[body_start..].find("</script>") else {
+            break;
+        };
+        if !open.contains("src=") {
+            let digest = Sha256::digest(rest[body_start..body_start + close].as_bytes());
+            hashes.push(format!("'sha256-{}'", base64(&digest)));
+        }
+        rest = &rest[body_start + close..];
+    }
+    hashes
+}
+
+/// Standard base64 with padding (RFC 4648 §4).
+fn base64(bytes: &[u8]) -> String {
+    const ALPHABET: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let mut out = String::with_capacity(bytes.len().div_ceil(3) * 4);
+    for chunk in bytes.chunks(3) {
+        let b = [
+            chunk[0],
+            *chunk.get(1).unwrap_or(&0),
+            *chunk.get(2).unwrap_or(&0),
+        ];
+        let n = (u32::from(b[0]) << 16) | (u32::from(b[1]) << 8) | u32::from(b[2]);
+        for i in 0..4 {
+            if i <= chunk.len() {
+                out.push(char::from(ALPHABET[((n >> (18 - 6 * i)) & 63) as usize]));
+            } else {
+                out.push('=');
+            }
+        }
+    }
+    out
+}
+
+/// The dashboard's Content-Security-Policy.
+pub fn content_security_policy() -> &'static str {
+    static CSP: OnceLock<String> = OnceLock::new();
+    CSP.get_or_init(|| {
+        format!(
+            "default-src 'self'; script-src 'self' {}; style-src 'self' 'unsafe-inline'; \
+             img-src 'self' data: blob:; connect-src 'self'; worker-src 'self' blob:; \
+             object-src 'none'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'",
+            inline_script_hashes().join(" ")
+        )
+    })
+}
+
 fn serve(f: &'static WebFile, headers: &HeaderMap) -> Response {
     let fresh = headers
         .get(header::IF_NONE_MATCH)
@@ -68,6 +141,15 @@ fn serve(f: &'static WebFile, headers: &HeaderMap) -> Response {
         (
             header::X_CONTENT_TYPE_OPTIONS,
             HeaderValue::from_static("nosniff"),
+        ),
+        (header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY")),
+        (
+            header::CONTENT_SECURITY_POLICY,
+            HeaderValue::from_static(content_security_policy()),
+        ),
+        (
+            header::REFERRER_POLICY,
+            HeaderValue::from_static("same-origin"),
         ),
     ];
     if fresh {
@@ -100,9 +182,9 @@ pub async fn index(headers: HeaderMap) -> Result<Response, ApiError> {
 }
 
 /// A file the dashboard loads (scripts, styles, three.js).
-#[utoipa::path(get, path = "/assets/{*path}", tag = "dashboard",
+#[utoipa::path(get, path = "/assets/{path}", tag = "dashboard",
     security(()),
-    params(("path" = String, Path, description = "file under web/, e.g. `app.js`")),
+    params(("path" = String, Path, description = "file under web/, e.g. `app.js` (may contain `/`)")),
     responses((status = 200, description = "the file, with its content type"),
         (status = 304, description = "unchanged since the ETag in If-None-Match"),
         (status = 404, body = super::ErrorBody)))]
@@ -131,6 +213,35 @@ mod tests {
             FILES.windows(2).all(|w| w[0].path < w[1].path),
             "sorted for binary search"
         );
+    }
+
+    #[test]
+    fn base64_matches_rfc_4648_vectors() {
+        for (input, want) in [
+            ("", ""),
+            ("f", "Zg=="),
+            ("fo", "Zm8="),
+            ("foo", "Zm9v"),
+            ("foobar", "Zm9vYmFy"),
+        ] {
+            assert_eq!(base64(input.as_bytes()), want);
+        }
+    }
+
+    #[test]
+    fn the_policy_allows_the_import_map_by_hash_and_forbids_framing() {
+        let csp = content_security_policy();
+        assert!(csp.contains("frame-ancestors 'none'"), "{csp}");
+        assert_eq!(
+            inline_script_hashes().len(),
+            1,
+            "index.html has one inline script"
+        );
+        assert!(csp.contains("'sha256-"), "{csp}");
+        assert!(!csp.contains("unsafe-inline'; img") || csp.contains("script-src 'self' 'sha256-"));
+        let response = serve(file("index.html").unwrap(), &HeaderMap::new());
+        assert_eq!(response.headers()[header::X_FRAME_OPTIONS], "DENY");
+        assert_eq!(response.headers()[header::CONTENT_SECURITY_POLICY], csp);
     }
 
     #[test]

@@ -16,9 +16,12 @@ use crate::webhooks::EVENT_TYPES;
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewWebhook {
-    /// Where to POST events: an `http://` or `https://` URL.
+    /// Where to POST events: an `http://` or `https://` URL without
+    /// credentials, on a network in `[webhooks] allowed_networks`.
+    #[schema(min_length = 1, max_length = 2048)]
     pub url: String,
     /// Event types to deliver (default: `job_created`, `job_transition`).
+    #[schema(max_items = 4)]
     pub events: Option<Vec<String>>,
 }
 
@@ -38,7 +41,7 @@ fn parse_id(raw: &str) -> Result<i64, ApiError> {
 /// Registers a webhook.
 #[utoipa::path(post, path = "/api/v1/webhooks", tag = "webhooks", request_body = NewWebhook,
     responses((status = 201, body = CreatedWebhook), (status = 401, body = ErrorBody),
-        (status = 403, body = ErrorBody), (status = 422, description = "bad URL or event type", body = ErrorBody)))]
+        (status = 403, body = ErrorBody), (status = 422, description = "bad URL or event type, a URL with credentials, or a target outside [webhooks] allowed_networks (nothing is registered)", body = ErrorBody)))]
 pub async fn create_webhook(
     State(state): State<AppState>,
     caller: Caller,
@@ -51,16 +54,14 @@ pub async fn create_webhook(
             e.body_text()
         ))
     })?;
-    let url = reqwest::Url::parse(req.url.trim())
-        .map_err(|e| ApiError::invalid(format!("`{}` is not a URL: {e}", req.url)))?;
-    if !matches!(url.scheme(), "http" | "https") || url.host_str().is_none() {
-        return Err(ApiError::invalid(format!(
-            "the webhook URL must be http:// or https:// with a host, not `{url}`"
-        )));
-    }
-    let events = req
+    let url = crate::webhooks::check_target(&req.url, &state.settings.webhooks.allowed_networks)
+        .await
+        .map_err(|e| ApiError::invalid(e.to_string()))?;
+    let mut events = req
         .events
         .unwrap_or_else(|| vec!["job_created".into(), "job_transition".into()]);
+    events.sort();
+    events.dedup();
     if events.is_empty() {
         return Err(ApiError::invalid(format!(
             "events must name at least one of {}",
@@ -94,7 +95,11 @@ pub async fn list_webhooks(
     caller: Caller,
 ) -> Result<Json<Vec<WebhookRecord>>, ApiError> {
     caller.require(Role::Operator)?;
-    Ok(Json(state.runner.store().webhooks().await?))
+    let mut hooks = state.runner.store().webhooks().await?;
+    for hook in &mut hooks {
+        hook.url = crate::webhooks::redact_credentials(&hook.url);
+    }
+    Ok(Json(hooks))
 }
 
 /// Removes a webhook; its delivery record stays.
@@ -118,6 +123,7 @@ pub async fn delete_webhook(
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct DeliveriesQuery {
     /// 1 to 1000, default 100.
     pub limit: Option<i64>,

@@ -21,6 +21,7 @@ use crate::jobs::state::{ArtifactRef, State};
 
 pub mod calibration;
 pub mod plant;
+pub mod sessions;
 
 /// Why the store failed. The message says what to check.
 #[derive(Debug, thiserror::Error)]
@@ -188,6 +189,11 @@ const SQLITE_MIGRATIONS: Embedded = Embedded(&[
         "calibration",
         include_str!("../../../migrations/sqlite/0003_calibration.sql"),
     ),
+    (
+        4,
+        "sessions",
+        include_str!("../../../migrations/sqlite/0004_sessions.sql"),
+    ),
 ]);
 const POSTGRES_MIGRATIONS: Embedded = Embedded(&[
     (
@@ -204,6 +210,11 @@ const POSTGRES_MIGRATIONS: Embedded = Embedded(&[
         3,
         "calibration",
         include_str!("../../../migrations/postgres/0003_calibration.sql"),
+    ),
+    (
+        4,
+        "sessions",
+        include_str!("../../../migrations/postgres/0004_sessions.sql"),
     ),
 ]);
 
@@ -560,33 +571,6 @@ impl Store {
                 ))
             })
             .collect()
-    }
-
-    /// Stores a login session by the sha256 of its cookie value.
-    pub async fn add_session(&self, token_sha256: &str, user_name: &str) -> Result<()> {
-        let _guard = self.write.lock().await;
-        sqlx::query(
-            "INSERT INTO sessions (token_sha256, user_name, created_at) VALUES ($1, $2, $3)",
-        )
-        .bind(token_sha256)
-        .bind(user_name)
-        .bind(now())
-        .execute(&self.pool)
-        .await?;
-        Ok(())
-    }
-
-    /// The (user name, role) of the session with this sha256.
-    pub async fn session(&self, token_sha256: &str) -> Result<Option<(String, String)>> {
-        let row = sqlx::query(
-            "SELECT u.name AS name, u.role AS role FROM sessions s \
-             JOIN users u ON u.name = s.user_name WHERE s.token_sha256 = $1",
-        )
-        .bind(token_sha256)
-        .fetch_optional(&self.pool)
-        .await?;
-        row.map(|r| Ok((r.try_get("name")?, r.try_get("role")?)))
-            .transpose()
     }
 }
 

@@ -91,6 +91,17 @@ impl Store {
             .collect()
     }
 
+    /// The job `who` created with `key`, if any; [`StoreError::Duplicate`]
+    /// when the key was used for a request with another fingerprint.
+    pub async fn idempotent_job(
+        &self,
+        who: &str,
+        key: &str,
+        fingerprint: &str,
+    ) -> Result<Option<i64>> {
+        self.idempotent_lookup(who, key, fingerprint).await
+    }
+
     async fn idempotent_lookup(
         &self,
         who: &str,
