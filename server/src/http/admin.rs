@@ -27,9 +27,14 @@ use crate::store::TokenRecord;
 #[serde(deny_unknown_fields)]
 pub struct NewToken {
     /// Who uses it, e.g. `mes-line-3`.
-    #[schema(min_length = 1, max_length = 100)]
+    #[schema(
+        min_length = 1,
+        max_length = 100,
+        pattern = "^[^\\u0000-\\u001f\\u007f-\\u009f]*[^\\s\\u0000-\\u001f\\u007f-\\u009f][^\\u0000-\\u001f\\u007f-\\u009f]*$"
+    )]
     pub name: String,
     /// `viewer`, `operator` or `admin`.
+    #[schema(pattern = "^(viewer|operator|admin)$")]
     pub role: String,
 }
 
@@ -123,9 +128,14 @@ pub async fn delete_token(
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewUser {
-    #[schema(min_length = 1, max_length = 100)]
+    #[schema(
+        min_length = 1,
+        max_length = 100,
+        pattern = "^[^\\u0000-\\u001f\\u007f-\\u009f]*[^\\s\\u0000-\\u001f\\u007f-\\u009f][^\\u0000-\\u001f\\u007f-\\u009f]*$"
+    )]
     pub name: String,
     /// `viewer`, `operator` or `admin`.
+    #[schema(pattern = "^(viewer|operator|admin)$")]
     pub role: String,
     /// 8 to 1024 characters.
     #[schema(min_length = 8, max_length = 1024)]
@@ -288,10 +298,10 @@ pub struct ConfigChange {
     /// Dotted key, e.g. `motion.rapid_mm_per_min`.
     pub key: String,
     /// In effect now (secrets redacted; absent: no such value now).
-    #[schema(value_type = Object)]
+    #[schema(value_type = Value)]
     pub running: serde_json::Value,
     /// In the candidate (secrets redacted).
-    #[schema(value_type = Object)]
+    #[schema(value_type = Value)]
     pub candidate: serde_json::Value,
 }
 
@@ -493,8 +503,8 @@ pub async fn get_config(
 /// validation the daemon runs at start-up, and lists the keys it would
 /// change. Changes nothing: a valid file takes effect at the next start.
 #[utoipa::path(post, path = "/api/v1/admin/config/check", tag = "admin",
-    request_body(content = String, content_type = "application/toml",
-        description = "a complete config.toml; missing keys mean the documented defaults"),
+    request_body(content = Option<String>, content_type = "text/plain",
+        description = "a complete config.toml as text (sent with any content type, e.g. application/toml); missing keys, or no body, mean the documented defaults"),
     responses((status = 200, body = ConfigCheck), (status = 400, body = ErrorBody),
         (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
         (status = 422, description = "not valid TOML, an unknown key, or a value out of range", body = ErrorBody)))]

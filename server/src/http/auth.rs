@@ -398,15 +398,14 @@ pub async fn login(
 /// session: revoke it with `DELETE /api/v1/admin/tokens/{id}`.
 #[utoipa::path(post, path = "/api/v1/logout", tag = "auth",
     responses(
-        (status = 204, description = "the session ended; the cookie is cleared"),
+        (status = 204, description = "the session ended and the cookie is cleared (with a token: nothing to end)"),
         (status = 401, description = "no live session", body = super::ErrorBody),
-        (status = 403, description = "sent by a page of another site (Origin)", body = super::ErrorBody),
-        (status = 422, description = "called with a token, which has no session", body = super::ErrorBody)))]
+        (status = 403, description = "sent by a page of another site (Origin)", body = super::ErrorBody)))]
 pub async fn logout(State(state): State<AppState>, caller: Caller) -> Result<Response, ApiError> {
     let Some(session) = &caller.session else {
-        return Err(ApiError::invalid(
-            "a token has no session to end; an admin revokes tokens with DELETE /api/v1/admin/tokens/{id}",
-        ));
+        // A token has no session: nothing to end (an admin revokes tokens
+        // with DELETE /api/v1/admin/tokens/{id}).
+        return Ok(StatusCode::NO_CONTENT.into_response());
     };
     state.runner.store().delete_session(session).await?;
     tracing::info!(who = %caller.who, "logged out");

@@ -9,6 +9,7 @@
 use std::collections::HashMap;
 use std::future::Future;
 use std::net::{IpAddr, SocketAddr};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -27,6 +28,8 @@ use super::limits::HttpLimits;
 #[derive(Debug, Default)]
 pub struct ConnTracker {
     open: Mutex<(usize, HashMap<IpAddr, usize>)>,
+    /// When freed memory was last handed back, ms since the epoch.
+    last_trim_ms: AtomicU64,
 }
 
 /// One counted connection; uncounted when dropped.
@@ -69,13 +72,47 @@ impl ConnTracker {
 
 impl Drop for ConnGuard {
     fn drop(&mut self) {
-        let mut open = self.tracker.lock();
-        open.0 = open.0.saturating_sub(1);
-        if let Some(n) = open.1.get_mut(&self.ip) {
-            *n -= 1;
-            if *n == 0 {
-                open.1.remove(&self.ip);
+        let idle = {
+            let mut open = self.tracker.lock();
+            open.0 = open.0.saturating_sub(1);
+            if let Some(n) = open.1.get_mut(&self.ip) {
+                *n -= 1;
+                if *n == 0 {
+                    open.1.remove(&self.ip);
+                }
             }
+            open.0 <= 1
+        };
+        if idle {
+            self.tracker.release_freed_memory();
+        }
+    }
+}
+
+impl ConnTracker {
+    /// When the daemon falls idle after a burst of connections, hands the
+    /// memory they freed back to the system: glibc keeps freed heap pages
+    /// in its per-thread arenas, so without this a burst of a few hundred
+    /// connections would stay in the RSS for good. At most once a second.
+    fn release_freed_memory(&self) {
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_millis() as u64)
+            .unwrap_or(0);
+        let last = self.last_trim_ms.load(Ordering::Relaxed);
+        if now.saturating_sub(last) < 1000
+            || self
+                .last_trim_ms
+                .compare_exchange(last, now, Ordering::Relaxed, Ordering::Relaxed)
+                .is_err()
+        {
+            return;
+        }
+        #[cfg(all(target_os = "linux", target_env = "gnu"))]
+        // SAFETY: malloc_trim only returns free pages to the kernel; it
+        // touches no memory in use and is thread-safe (glibc malloc(3)).
+        unsafe {
+            libc::malloc_trim(0);
         }
     }
 }

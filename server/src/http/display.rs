@@ -59,9 +59,11 @@ const RAPID_MM_PER_MIN: f64 = 5000.0;
 #[into_params(parameter_in = Query)]
 pub struct DisplayQuery {
     /// Most points sent for a cloud (1 to 2 000 000, default 150 000).
+    #[param(minimum = 1, maximum = 2_000_000)]
     pub max_points: Option<usize>,
     /// Per-vertex PLY property sent as `scalar` (default: the first of
     /// `distance_mm`, `depth_um`, `deviation_um`, `deviation_mm` the file has).
+    #[param(pattern = "^[A-Za-z0-9_]{1,64}$")]
     pub scalar: Option<String>,
 }
 

@@ -76,6 +76,11 @@ pub async fn events(
     Ok(ws
         .max_message_size(max_message)
         .max_frame_size(max_message)
+        // tungstenite's defaults (128 KiB each way per socket) make a few
+        // hundred idle sockets tens of MB that the allocator keeps after
+        // they close; events are small, so small buffers cost nothing.
+        .read_buffer_size(8 * 1024)
+        .write_buffer_size(0)
         .on_upgrade(move |socket| async move {
             let _counted = counted;
             feed(socket, topics, rx, stopping, max_topics).await

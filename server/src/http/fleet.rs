@@ -18,8 +18,10 @@ pub struct FleetQuery {
     /// Only this cell's jobs.
     pub cell: Option<String>,
     /// 1 to 1000, default 100.
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
     /// Default 0.
+    #[param(minimum = 0)]
     pub offset: Option<i64>,
 }
 

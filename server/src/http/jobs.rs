@@ -74,7 +74,7 @@ fn multipart_error(e: axum::extract::multipart::MultipartError) -> ApiError {
 
 /// Creates a job from an uploaded nominal STL and parameters.
 #[utoipa::path(post, path = "/api/v1/jobs", tag = "jobs",
-    params(("Idempotency-Key" = Option<String>, Header,
+    params(("Idempotency-Key" = Option<String>, Header, pattern = "^[!-~]{1,255}$",
         description = "1 to 255 visible ASCII characters: a retry with the same key gets the same job, never a second one")),
     request_body(content = CreateJobForm, content_type = "multipart/form-data"),
     responses(
@@ -214,11 +214,17 @@ pub async fn job_parameters(
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct ListQuery {
-    /// A state name (`running`, `failed`, …) or a full state (`running:scan`).
+    /// A state name (`running`, `failed`, …); a full state (`running:scan`)
+    /// is accepted too.
+    #[param(
+        pattern = "^(created|running|scanned|aligned|extracted|prepared|machined|printed|awaiting_approval|paused|failed|aborted|interrupted)$"
+    )]
     pub state: Option<String>,
     /// 1 to 1000, default 100.
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
     /// Default 0.
+    #[param(minimum = 0)]
     pub offset: Option<i64>,
 }
 

@@ -130,7 +130,8 @@ impl Modify for CommonResponses {
                     )
                 });
         };
-        for item in openapi.paths.paths.values_mut() {
+        for (path, item) in openapi.paths.paths.iter_mut() {
+            let mtconnect = path.starts_with("/mtconnect");
             for op in [
                 &mut item.get,
                 &mut item.post,
@@ -160,6 +161,20 @@ impl Modify for CommonResponses {
                     );
                 } else if reads_query {
                     add(op, "422", "a query parameter is malformed or out of range");
+                }
+                if mtconnect {
+                    // MTConnect Part 1 §8: INVALID_REQUEST / OUT_OF_RANGE
+                    // as an MTConnectError document (XML or JSON).
+                    op.responses
+                        .responses
+                        .entry("400".to_owned())
+                        .or_insert_with(|| {
+                            RefOr::T(
+                                ResponseBuilder::new()
+                                    .description("an MTConnectError document: INVALID_REQUEST or OUT_OF_RANGE")
+                                    .build(),
+                            )
+                        });
                 }
                 add(
                     op,

@@ -329,6 +329,7 @@ pub fn html(report: &JobReport) -> String {
 #[into_params(parameter_in = Query)]
 pub struct ReportQuery {
     /// `json` (default) or `html` (a printable page).
+    #[param(pattern = "^(json|html)$")]
     pub format: Option<String>,
 }
 

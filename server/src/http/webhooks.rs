@@ -126,6 +126,7 @@ pub async fn delete_webhook(
 #[into_params(parameter_in = Query)]
 pub struct DeliveriesQuery {
     /// 1 to 1000, default 100.
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
 }
 

@@ -130,7 +130,7 @@ async fn unknown_names_cost_what_known_names_cost() {
     // Warm both paths (the stand-in hash is made once).
     login(&app, "nobody", "wrong password").await;
     login(&app, "ana", "wrong password").await;
-    let mut median = |name: &'static str| {
+    let median = |name: &'static str| {
         let app = &app;
         async move {
             let mut times = Vec::new();

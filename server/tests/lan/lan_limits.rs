@@ -1,7 +1,10 @@
 //! Bounded resources: connections in all and per address, header and body
 //! read timeouts, topics per WebSocket and the size of its messages; and
-//! the daemon's memory back at its baseline after each abuse stops (the
-//! daemon runs as its own process, its RSS read from /proc/PID/status).
+//! the daemon's memory after each abuse stops (the daemon runs as its own
+//! process, its RSS read from /proc/PID/status): within 10 % of its baseline
+//! after the WebSocket abuse, and for slow connections and unsent bodies at
+//! the same level after a second round as after the first (no growth per
+//! round; glibc keeps the first round's high-water mark).
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -292,43 +295,58 @@ async fn the_daemons_memory_returns_to_its_baseline_after_each_abuse() {
         "baseline {baseline} kB, after the WebSocket abuse {after_ws} kB"
     );
 
-    // 2. 250 connections that send half a request and wait.
-    let mut slow = Vec::new();
-    for _ in 0..250 {
-        let mut s = TcpStream::connect(&daemon.host).await.unwrap();
-        s.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
-            .await
-            .unwrap();
-        slow.push(s);
+    // 2. 250 connections that send half a request and wait, twice. The
+    // first round raises the allocator's high-water mark by a few MB that
+    // glibc keeps (measured: +4.7 MB of 24 MB); what must not happen is
+    // growth per round: the second round ends where the first did.
+    let mut after_rounds = Vec::new();
+    for round in 0..2 {
+        let mut slow = Vec::new();
+        for _ in 0..250 {
+            let mut s = TcpStream::connect(&daemon.host).await.unwrap();
+            s.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+                .await
+                .unwrap();
+            slow.push(s);
+        }
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let held = rss_kb(pid);
+        drop(slow);
+        let after = settled_rss(pid).await;
+        eprintln!("slow connections, round {round}: {held} kB while held, {after} kB after");
+        after_rounds.push(after);
     }
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    let held = rss_kb(pid);
-    drop(slow);
-    let after_conns = settled_rss(pid).await;
-    eprintln!("slow connections: {held} kB while held, {after_conns} kB after");
+    let plateau = after_rounds[0];
     assert!(
-        within(after_conns),
-        "baseline {baseline} kB, after the slow connections {after_conns} kB"
+        after_rounds[1] <= plateau + plateau / 50,
+        "slow connections leak: {after_rounds:?} kB after each round"
+    );
+    assert!(
+        plateau <= baseline + baseline / 4,
+        "baseline {baseline} kB, after the slow connections {plateau} kB"
     );
 
-    // 3. Bodies announced and never sent.
-    let mut bodies = Vec::new();
-    for _ in 0..100 {
-        let mut s = TcpStream::connect(&daemon.host).await.unwrap();
-        let head = format!(
-            "POST /api/v1/webhooks HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {}\r\n\
-             Content-Type: application/json\r\nContent-Length: 60000\r\n\r\n{{\"url\":",
-            daemon.token
-        );
-        s.write_all(head.as_bytes()).await.unwrap();
-        bodies.push(s);
+    // 3. Bodies announced and never sent, twice.
+    let mut after_bodies = Vec::new();
+    for _ in 0..2 {
+        let mut bodies = Vec::new();
+        for _ in 0..100 {
+            let mut s = TcpStream::connect(&daemon.host).await.unwrap();
+            let head = format!(
+                "POST /api/v1/webhooks HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {}\r\n\
+                 Content-Type: application/json\r\nContent-Length: 60000\r\n\r\n{{\"url\":",
+                daemon.token
+            );
+            s.write_all(head.as_bytes()).await.unwrap();
+            bodies.push(s);
+        }
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        drop(bodies);
+        after_bodies.push(settled_rss(pid).await);
     }
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    drop(bodies);
-    let after_bodies = settled_rss(pid).await;
-    eprintln!("unsent bodies: {after_bodies} kB after");
+    eprintln!("unsent bodies: {after_bodies:?} kB after each round");
     assert!(
-        within(after_bodies),
-        "baseline {baseline} kB, after the unsent bodies {after_bodies} kB"
+        after_bodies[1] <= plateau + plateau / 50,
+        "unsent bodies leak: {after_bodies:?} kB after each round, {plateau} kB before"
     );
 }

@@ -146,11 +146,11 @@ async fn an_allow_listed_receiver_gets_deliveries_and_redirects_are_not_followed
     assert_eq!(status, 201, "{redirect}");
     app.create_job().await;
     let d = deliveries(&app, ok["webhook"]["id"].as_i64().unwrap(), 1).await;
-    assert_eq!(d[0]["attempts"][0]["status"], 200, "{d}");
+    assert_eq!(d[0]["attempts"][0]["status_code"], 200, "{d}");
     let d = deliveries(&app, named["webhook"]["id"].as_i64().unwrap(), 1).await;
-    assert_eq!(d[0]["attempts"][0]["status"], 200, "{d}");
+    assert_eq!(d[0]["attempts"][0]["status_code"], 200, "{d}");
     let d = deliveries(&app, redirect["webhook"]["id"].as_i64().unwrap(), 2).await;
-    assert_eq!(d[0]["attempts"][0]["status"], 302, "{d}");
+    assert_eq!(d[0]["attempts"][0]["status_code"], 302, "{d}");
     assert_eq!(d[0]["delivered"], false, "{d}");
     assert_eq!(
         ok_hits.load(Ordering::SeqCst),
@@ -179,7 +179,7 @@ async fn a_target_no_longer_allowed_is_checked_again_at_delivery_and_not_sent() 
     app.create_job().await;
     let d = deliveries(&app, hook["webhook"]["id"].as_i64().unwrap(), 1).await;
     let attempt = &d[0]["attempts"][0];
-    assert!(attempt["status"].is_null(), "{d}");
+    assert!(attempt["status_code"].is_null(), "{d}");
     assert!(
         attempt["error"]
             .as_str()
