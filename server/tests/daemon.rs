@@ -482,7 +482,7 @@ async fn every_route_is_in_the_openapi_document() {
     }
     for (method, path) in routes {
         assert!(
-            doc["paths"][path][method.to_lowercase()].is_object(),
+            doc["paths"][path.as_str()][method.to_lowercase()].is_object(),
             "{method} {path} is missing from the OpenAPI document"
         );
     }
