@@ -87,7 +87,7 @@ fn inline_script_hashes() -> Vec<String> {
             break;
         };
         if !open.contains("src=") {
-            let digest = Sha256::digest(rest[body_start..body_start + close].as_bytes());
+            let digest = Sha256::digest(&rest.as_bytes()[body_start..body_start + close]);
             hashes.push(format!("'sha256-{}'", base64(&digest)));
         }
         rest = &rest[body_start + close..];

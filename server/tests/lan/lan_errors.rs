@@ -63,12 +63,7 @@ async fn nominals_that_are_no_closed_solid_are_refused_and_nothing_is_stored() {
     let app = spawn_app(dir.path()).await;
     let open_triangle = "solid x\nfacet normal 0 0 1\n outer loop\n  vertex 0 0 0\n  vertex 1 0 0\n  vertex 0 1 0\n endloop\nendfacet\nendsolid x\n";
     // The tetrahedron without its last face: a shell with a hole.
-    let open_shell = TETRA_STL
-        .rsplitn(2, "facet normal")
-        .nth(1)
-        .unwrap()
-        .to_owned()
-        + "endsolid t\n";
+    let open_shell = TETRA_STL.rsplit_once("facet normal").unwrap().0.to_owned() + "endsolid t\n";
     let mut binary_empty = vec![0u8; 84];
     binary_empty[..5].copy_from_slice(b"empty");
     for (what, stl) in [
