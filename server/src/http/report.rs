@@ -326,8 +326,10 @@ pub fn html(report: &JobReport) -> String {
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct ReportQuery {
     /// `json` (default) or `html` (a printable page).
+    #[param(pattern = "^(json|html)$")]
     pub format: Option<String>,
 }
 
