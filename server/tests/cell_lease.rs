@@ -40,7 +40,11 @@ async fn a_second_start_is_refused_while_a_job_waits_at_a_gate_and_allowed_after
 
     let (s, b) = start(&app, second).await;
     assert_held_by(s, &b, first);
-    assert_eq!(app.state(second).await, "created", "nothing of job 2 changed");
+    assert_eq!(
+        app.state(second).await,
+        "created",
+        "nothing of job 2 changed"
+    );
 
     // The first job fails at machining: the part is still clamped.
     app.executor

@@ -254,8 +254,10 @@ impl Inner {
         let profiles = plan(blocks, settings.junction_deviation_mm);
         self.cmd("OpenBuf").await?;
         *lines_sent += 1;
-        // Unfinished segments: (cumulative end time, program line).
-        let mut unfinished: VecDeque<(f64, usize)> = VecDeque::new();
+        // Unfinished segments: (cumulative end time, program line, the
+        // block's commanded speed in units/min: the feed the KFLOP is
+        // executing once the segment reaches the front).
+        let mut unfinished: VecDeque<(f64, usize, f64)> = VecDeque::new();
         let mut replies: VecDeque<oneshot::Receiver<Result<String, HardwareError>>> =
             VecDeque::new();
         let mut queued_t = 0.0;
@@ -303,7 +305,7 @@ impl Inner {
                 replies.push_back(self.send(line).await?);
                 *lines_sent += 1;
                 queued_t += t;
-                unfinished.push_back((queued_t, block.line));
+                unfinished.push_back((queued_t, block.line, block.v_max * 60.0));
                 while let Some(front) = replies.front_mut() {
                     match front.try_recv() {
                         Ok(result) => {
@@ -375,13 +377,16 @@ impl Inner {
         Ok(t.abs())
     }
 
-    fn publish_progress(&self, unfinished: &VecDeque<(f64, usize)>, capacity: usize) {
-        let line = unfinished.front().map(|(_, l)| *l as u64);
+    fn publish_progress(&self, unfinished: &VecDeque<(f64, usize, f64)>, capacity: usize) {
+        let front = unfinished.front();
+        let line = front.map(|(_, l, _)| *l as u64);
+        let feed = front.map(|(_, _, f)| *f);
         let fill = unfinished.len() as f64 / capacity as f64;
         self.shared.status.send_modify(|s| {
             if line.is_some() {
                 s.program_line = line;
             }
+            s.feed_mm_per_min = feed.unwrap_or(0.0);
             s.buffer_fill = fill;
         });
     }
@@ -474,6 +479,7 @@ impl Inner {
         self.shared.status.send_modify(|s| {
             s.program_line = None;
             s.buffer_fill = 0.0;
+            s.feed_mm_per_min = 0.0;
         });
         result?;
         Ok(ProgramReport {
@@ -600,9 +606,16 @@ impl Inner {
         }
         let thread = self.settings().kflop_home_thread;
         self.cmd(&format!("Kill{thread}")).await?;
+        // The spindle stops with the motion: its output bit is cleared and
+        // the status says 0 rpm (the KFLOP reports no spindle speed, so the
+        // status holds what the driver last commanded).
+        let bit = self.settings().kflop_spindle_bit;
+        self.cmd(&format!("ClearBit{bit}")).await?;
         self.shared.status.send_modify(|s| {
             s.program_line = None;
             s.buffer_fill = 0.0;
+            s.feed_mm_per_min = 0.0;
+            s.spindle_rpm = 0.0;
         });
         Ok(())
     }
@@ -705,8 +718,8 @@ fn to_gpos(p: &AxesPosition) -> mend_geometry::gcode::Position {
     mend_geometry::gcode::Position::new(p.x, p.y, p.z, p.a, p.b)
 }
 
-fn finish(unfinished: &mut VecDeque<(f64, usize)>, done_t: f64) {
-    while let Some((end, _)) = unfinished.front() {
+fn finish(unfinished: &mut VecDeque<(f64, usize, f64)>, done_t: f64) {
+    while let Some((end, ..)) = unfinished.front() {
         if *end <= done_t + 1e-9 {
             unfinished.pop_front();
         } else {

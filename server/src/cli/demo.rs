@@ -341,15 +341,21 @@ async fn run_daemon_demo(
     };
     let shutdown = crate::app::shutdown_signal();
     tokio::pin!(shutdown);
-    let result = tokio::select! {
-        r = drive_job(&api, &login, once, dir, time_scale, out) => r,
-        () = &mut shutdown => Err(anyhow::anyhow!("stopped by a signal before the job ended")),
+    let (result, signalled) = tokio::select! {
+        r = drive_job(&api, &login, once, dir, time_scale, out) => (r, false),
+        () = &mut shutdown => (Err(anyhow::anyhow!("stopped by a signal before the job ended")), true),
     };
-    if !once && result.is_ok() {
-        let _ = super::out_line(
-            out,
-            "The dashboard stays up; Ctrl-C or SIGTERM stops the demo.",
-        );
+    // Without `--once` the demo is a dashboard to look at: a job that
+    // failed is the case a technician most wants to see there, so the
+    // daemon stays up whatever the job's end (a signal still stops it).
+    if !once && !signalled {
+        let line = match &result {
+            Ok(()) => "The dashboard stays up; Ctrl-C or SIGTERM stops the demo.".to_owned(),
+            Err(e) => format!(
+                "The job did not finish ({e:#}); the dashboard stays up to show why. Ctrl-C or SIGTERM stops the demo."
+            ),
+        };
+        let _ = super::out_line(out, &line);
         let _ = out.flush();
         shutdown.await;
     }

@@ -197,8 +197,9 @@ pub fn run_repair(
     timings.extend(stage_times);
     timings.insert("total", total.elapsed().as_secs_f64() * 1e3);
     let mut report = repair_report::report_json(&result, &timings);
-    report["symmetry"] = serde_json::json!(mend_geometry::pipeline::nominal_symmetry(&nominal.mesh)
-        .map_or_else(|_| "unknown".to_string(), |s| s.name()));
+    report["symmetry"] =
+        serde_json::json!(mend_geometry::pipeline::nominal_symmetry(&nominal.mesh)
+            .map_or_else(|_| "unknown".to_string(), |s| s.name()));
     repair_report::add_plan(&mut report, plan);
     let fragment = repair_report::toolpath_json(toolpaths);
     report["toolpaths"] = fragment["toolpaths"].clone();

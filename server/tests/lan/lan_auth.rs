@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use crate::common::{settings, spawn_app_with_executor, TestApp};
 use mendcell::auth::hash_password;
-use mendcell::jobs::ScriptedExecutor;
+use mendcell::runner::scripted::ScriptedExecutor;
 use mendcell::store::sessions::SessionExpiry;
 use serde_json::{json, Value};
 

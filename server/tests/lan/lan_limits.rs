@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use crate::common::{connect_ws, settings, spawn_app_with_executor, TestApp};
 use futures_util::{SinkExt, StreamExt};
-use mendcell::jobs::ScriptedExecutor;
+use mendcell::runner::scripted::ScriptedExecutor;
 use serde_json::json;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;

@@ -12,7 +12,7 @@ use crate::common::{settings, spawn_app_with_executor, TestApp};
 use axum::http::{HeaderMap, StatusCode};
 use axum::routing::post;
 use axum::Router;
-use mendcell::jobs::ScriptedExecutor;
+use mendcell::runner::scripted::ScriptedExecutor;
 use serde_json::{json, Value};
 
 /// A receiver on loopback: counts its requests and answers `status` (with
