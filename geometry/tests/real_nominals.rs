@@ -135,7 +135,14 @@ fn check(name: &str, nominal: TriMesh, kind: DamageKind, yaw_deg: f64, tilt_deg:
         case.result.damage.regions.len()
     );
     assert!(mean <= 0.03, "{name}: mean placement error {mean} mm");
-    assert!(rot <= 0.05, "{name}: rotation error {rot} deg");
+    // Any of a symmetric part's equivalent poses is right (the nut maps onto
+    // itself turned end over end): there the surface error above is the
+    // measure, and the rotation is held only on parts without symmetry.
+    let symmetry = mend_geometry::pipeline::nominal_symmetry(case.scene.part.nominal())
+        .expect("the nominal's surface");
+    if !symmetry.is_symmetric() {
+        assert!(rot <= 0.05, "{name}: rotation error {rot} deg");
+    }
     assert_eq!(case.result.damage.regions.len(), 1, "{name}: regions");
     assert!(recall >= 0.99, "{name}: recall {recall}");
     assert!(precision >= 0.95, "{name}: precision {precision}");
