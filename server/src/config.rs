@@ -18,7 +18,7 @@ pub struct Settings {
     pub database: DatabaseSettings,
     /// Limits for clients on the shop LAN: connections, timeouts, WebSocket
     /// topics, login backoff, session expiry (see `http/limits.rs`).
-    pub http: crate::http::limits::HttpLimits,
+    pub http: crate::http_settings::HttpLimits,
     /// Scan-to-damage steps (see `scan_settings.rs`).
     pub table: crate::scan_settings::TableSettings,
     pub merge: crate::scan_settings::MergeSettings,
@@ -45,7 +45,7 @@ pub struct Settings {
     pub toolpath: crate::toolpath_settings::ToolpathSettings,
     pub post: crate::toolpath_settings::PostSettings,
     /// The tool table G43 / G41 / G42 read (see `cli/gcode.rs`).
-    pub tools: crate::cli::gcode::ToolsSettings,
+    pub tools: crate::tools_settings::ToolsSettings,
 }
 
 impl Settings {
@@ -255,7 +255,24 @@ impl Settings {
                 expected,
             });
         }
-        crate::http::limits::validate(&self.http, &self.server.bind, path)?;
+        crate::http_settings::validate(&self.http, &self.server.bind, path).map_err(
+            |e| match e {
+                crate::http_settings::InvalidLimits::OutOfRange {
+                    path,
+                    key,
+                    value,
+                    expected,
+                } => ConfigError::OutOfRange {
+                    path,
+                    key,
+                    value,
+                    expected,
+                },
+                crate::http_settings::InvalidLimits::Invalid { path, reason } => {
+                    ConfigError::Invalid { path, reason }
+                }
+            },
+        )?;
         Ok(())
     }
 }

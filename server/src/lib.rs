@@ -11,6 +11,7 @@ pub mod config;
 pub mod events;
 pub mod executor;
 pub mod http;
+pub mod http_settings;
 pub mod jobs;
 pub mod plant;
 pub mod plant_settings;
@@ -21,6 +22,7 @@ pub mod scan_settings;
 pub mod store;
 pub mod strategy_settings;
 pub mod toolpath_settings;
+pub mod tools_settings;
 pub mod webhooks;
 
 pub use config::Settings;

@@ -160,6 +160,19 @@ async fn kill_9_during_jobs_loses_nothing_and_nothing_resumes() {
             let _ = child.wait();
             break;
         }
+        // The last round's job still holds the clamped part (it came back
+        // interrupted): the operator aborts it before starting the next.
+        for (id, (state, _)) in &now {
+            if !matches!(state.as_str(), "created" | "printed" | "aborted") {
+                let r = c
+                    .post(format!("{base}/api/v1/jobs/{id}/abort"))
+                    .bearer_auth(&secret)
+                    .send()
+                    .await
+                    .unwrap();
+                assert_eq!(r.status().as_u16(), 200, "round {round}: abort job {id}");
+            }
+        }
         // Reset the cell and start a job; kill at a random moment.
         let r = c
             .post(format!("{base}/api/v1/cell/reset"))

@@ -106,7 +106,7 @@ fn gcode_check_names_the_line_of_unsupported_features() {
     assert_eq!(out.status.code(), Some(1));
     assert!(
         lines[0].ends_with(
-            "sub.ngc: line 2: unsupported: M98 (subroutine call / return); expand subroutines in the post-processor"
+            "sub.ngc: line 2: M98 calls a subprogram that is not in this file: add its O-number line (e.g. O100) and body ending in M99 after the main program's M2/M30"
         ),
         "{}",
         lines[0]
@@ -132,14 +132,24 @@ fn gcode_check_on_shared_programs() {
     let tmp = tempfile::tempdir().unwrap();
     let (out, lines) = check(tmp.path(), &[&circle, &drill], &[]);
     assert_eq!(out.status.code(), Some(1));
+    // circle.gcode has no M2/M30: it runs, with a warning that says so.
+    let all = lines.join("\n");
     assert!(
-        lines[0].contains("circle.gcode: OK (7 moves"),
-        "{}",
-        lines[0]
+        lines
+            .iter()
+            .any(|l| l.contains("circle.gcode: OK (7 moves")),
+        "{all}"
     );
     assert!(
-        lines[1].contains("G83_Peck_Drill_Cycle.ngc: line 3: unsupported: G83 (canned cycle)"),
-        "{}",
-        lines[1]
+        lines.iter().any(
+            |l| l.contains("circle.gcode: warning: line 7: the program ends without M2 or M30")
+        ),
+        "{all}"
+    );
+    assert!(
+        lines.iter().any(
+            |l| l.contains("G83_Peck_Drill_Cycle.ngc: line 3: unsupported: G83 (canned cycle)")
+        ),
+        "{all}"
     );
 }

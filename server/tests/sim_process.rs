@@ -288,6 +288,10 @@ async fn the_daemon_runs_on_mendcell_sim_and_a_killed_simulator_latches_the_cell
     // Job 2 scans the worn copy the simulator clamped from the job's own
     // nominal (PUT /sim/part) at the angles its KFLOP simulator reached,
     // and the daemon finds the one cavity in it.
+    // The failed job still holds the clamped part: the operator aborts it
+    // to free the cell for the next one.
+    let (code, body) = c.post(&format!("/api/v1/jobs/{first}/abort")).await;
+    assert_eq!(code, 200, "{body}");
     let second = start_job(&c).await;
     let deadline = Instant::now() + Duration::from_secs(600);
     let job = loop {

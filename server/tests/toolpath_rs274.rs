@@ -77,7 +77,21 @@ fn run_rs274(rs274: &Path, text: &str) -> Result<Vec<Canon>, String> {
                     v[4] + g5x[4],
                 ),
             }),
-            "ARC_FEED" => return Err("the post emits no arcs".into()),
+            // The post's arcs are level runs in G17: ARC_FEED(x, y, cx, cy,
+            // turns, z, a, b, c, …) ends at (x, y, z, a, b).
+            "SELECT_PLANE" if !args.contains("XY") => {
+                return Err(format!("the post selects another plane: {args}"))
+            }
+            "ARC_FEED" if v.len() >= 8 => moves.push(Canon {
+                rapid: false,
+                end: Position::new(
+                    v[0] + g5x[0],
+                    v[1] + g5x[1],
+                    v[5] + g5x[2],
+                    v[6] + g5x[3],
+                    v[7] + g5x[4],
+                ),
+            }),
             _ => {}
         }
     }

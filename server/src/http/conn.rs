@@ -22,7 +22,7 @@ use tokio::io::AsyncWriteExt;
 use tokio::net::TcpListener;
 use tower::ServiceExt;
 
-use super::limits::HttpLimits;
+use crate::http_settings::HttpLimits;
 
 /// Counts open connections, in all and per address.
 #[derive(Debug, Default)]

@@ -13,7 +13,6 @@ mod events;
 mod fleet;
 mod idempotency;
 mod jobs;
-pub mod limits;
 pub mod metrics;
 pub mod mtconnect;
 pub mod openapi;

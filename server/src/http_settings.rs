@@ -5,13 +5,26 @@
 //! a dashboard session lives. Every default here is the value shown in the
 //! shipped config.toml (a test in `config.rs` keeps the two equal).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::ConfigError;
-
 /// `[http]`: the daemon's limits for clients.
+/// Why the `[http]` section or `server.bind` cannot be used; the
+/// configuration turns it into its own error, naming the file.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum InvalidLimits {
+    #[error("{}: {key} = {value} is out of range: expected {expected}", path.display())]
+    OutOfRange {
+        path: PathBuf,
+        key: &'static str,
+        value: String,
+        expected: &'static str,
+    },
+    #[error("{}: {reason}", path.display())]
+    Invalid { path: PathBuf, reason: String },
+}
+
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct HttpLimits {
@@ -64,8 +77,13 @@ impl Default for HttpLimits {
     }
 }
 
-fn out_of_range(path: &Path, key: &'static str, value: u64, expected: &'static str) -> ConfigError {
-    ConfigError::OutOfRange {
+fn out_of_range(
+    path: &Path,
+    key: &'static str,
+    value: u64,
+    expected: &'static str,
+) -> InvalidLimits {
+    InvalidLimits::OutOfRange {
         path: path.to_owned(),
         key,
         value: value.to_string(),
@@ -75,9 +93,9 @@ fn out_of_range(path: &Path, key: &'static str, value: u64, expected: &'static s
 
 /// Checks the ranges the types cannot express, and that `server.bind` is an
 /// address the daemon can listen on (`IP:port` or `host:port`).
-pub fn validate(limits: &HttpLimits, bind: &str, path: &Path) -> Result<(), ConfigError> {
+pub fn validate(limits: &HttpLimits, bind: &str, path: &Path) -> Result<(), InvalidLimits> {
     if let Err(reason) = check_bind(bind) {
-        return Err(ConfigError::Invalid {
+        return Err(InvalidLimits::Invalid {
             path: path.to_owned(),
             reason: format!(
                 "server.bind = {bind:?} is not an address to listen on: {reason}; use IP:PORT, e.g. \"0.0.0.0:8080\" or \"127.0.0.1:8080\""
