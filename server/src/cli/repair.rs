@@ -151,9 +151,7 @@ pub fn run_repair(
         &nominal_in_machine,
         &regions,
         &result.clean_scan,
-        &settings
-            .strategy
-            .config_for_tool(&settings.table, &settings.toolpath),
+        &settings.strategy.config(&settings.table),
         &settings.toolpath_config("offline"),
         &mut |s: PrepareStage| on_stage(s.name()),
     );

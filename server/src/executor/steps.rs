@@ -409,9 +409,7 @@ pub async fn prepare(ctx: &StepContext, settings: &Settings) -> anyhow::Result<S
     let settings = &super::parameters::job_settings(settings, &ctx.parameters).map_err(|e| {
         anyhow!("the job's parameters cannot be used: {e}; abort this job and create it again with valid parameters")
     })?;
-    let config = settings
-        .strategy
-        .config_for_tool(&settings.table, &settings.toolpath);
+    let config = settings.strategy.config(&settings.table);
     let toolpath_config = settings.toolpath_config(&format!("job-{}", ctx.job_id));
     let progress = ctx.clone();
     let made = spawn_blocking_in_span(move || -> anyhow::Result<(Vec<NewArtifact>, serde_json::Value)> {
