@@ -28,15 +28,9 @@ use nalgebra::UnitQuaternion;
 use parry3d_f64::query::PointQuery;
 use parry3d_f64::shape::{TriMesh as ParryMesh, TriMeshFlags};
 
-/// Where the part sits on the table (F0): yawed 28.6°, on a 15 mm riser
-/// over the plate, as a part is clamped for work on its sides (flat on the
-/// plate, the tool holder would meet the platter before reaching a defect
-/// low on a side face; the strategy checks that, see below).
+/// Where the part sits on the table (F0): on the plate, yawed 28.6°.
 fn pose() -> Isometry3 {
-    Isometry3::new(
-        Vector3::new(150.0, 150.0, 15.0),
-        Vector3::new(0.0, 0.0, 0.5),
-    )
+    Isometry3::new(Vector3::new(150.0, 150.0, 0.0), Vector3::new(0.0, 0.0, 0.5))
 }
 
 fn transformed(mesh: &TriMesh, iso: &Isometry3) -> TriMesh {
@@ -509,36 +503,19 @@ fn a_side_face_defect_on_a_tall_part_is_cut_from_the_side() {
         pitch_max_deg: 0.0,
         ..StrategyConfig::default()
     };
-    // From above, the holder cannot reach a cavity in the side of a 50 mm
-    // wall: the plan says so (its checks fail, naming the blocked floor)
-    // instead of handing the toolpaths a cut the cell cannot make.
-    let machine_from_nominal = pose();
-    let nominal_machine = transformed(part.nominal(), &machine_from_nominal);
-    let regions: Vec<RegionInput> = truth_points(&part)
-        .iter()
-        .enumerate()
-        .map(|(k, pts)| RegionInput {
-            id: k as u32,
-            points_in_machine: pts.iter().map(|p| machine_from_nominal * p).collect(),
-            mean_outward_normal: machine_from_nominal.rotation * part.damages()[k].normal,
-        })
-        .collect();
-    let vertical = strategy::plan(&nominal_machine, &regions, &vertical_only).expect("plan");
-    let c = &vertical.regions[0].checks;
-    assert!(c.holder_blocked_nodes > 0, "{c:?}");
-    assert!(c.holder_intrusion_mm > 1.0, "{c:?}");
-    assert!(!c.ok && !vertical.checks.all_ok);
-    println!(
-        "side-face cavity: table {:.1} mm³ vs vertical {:.1} mm³ ({:.3}), vertical refused: \
-         holder blocked at {} floor nodes, {:.1} mm deep",
-        table.deposit_mm3,
-        vertical.volumes.deposit_mm3,
-        table.deposit_mm3 / vertical.volumes.deposit_mm3,
-        c.holder_blocked_nodes,
-        c.holder_intrusion_mm
+    let vertical = check_case(
+        "bracket side cavity, vertical access",
+        &part,
+        &vertical_only,
+        false,
     );
-    assert!(table.deposit_mm3 <= vertical.volumes.deposit_mm3 / 5.0);
-    assert_eq!(table.plan.regions[0].checks.holder_blocked_nodes, 0);
+    println!(
+        "side-face cavity: table {:.1} mm³ vs vertical {:.1} mm³ ({:.3})",
+        table.deposit_mm3,
+        vertical.deposit_mm3,
+        table.deposit_mm3 / vertical.deposit_mm3
+    );
+    assert!(table.deposit_mm3 <= vertical.deposit_mm3 / 5.0);
     let r = &table.plan.regions[0];
     let normal = pose().rotation * site.normal;
     assert!(

@@ -62,8 +62,6 @@ impl StrategySettings {
                 mill_diameter_mm: self.mill_diameter_mm,
                 mill_flute_length_mm: self.mill_flute_length_mm,
                 holder_diameter_mm: self.holder_diameter_mm,
-                stickout_mm: ToolConfig::default().stickout_mm,
-                tool_holder_diameter_mm: ToolConfig::default().tool_holder_diameter_mm,
                 nozzle_diameter_mm: self.nozzle_diameter_mm,
                 torch_body_half_width_mm: self.torch_body_half_width_mm,
                 torch_body_height_mm: self.torch_body_height_mm,
@@ -83,25 +81,6 @@ impl StrategySettings {
     }
 }
 
-impl StrategySettings {
-    /// [`Self::config`] with the milling tool's stickout and holder from
-    /// `[toolpath]` (the tool `toolpath.mill.tool` names), so that the
-    /// orientation keeps the holder that will really cut clear of the part
-    /// and the table. Without that tool, the geometry defaults stay.
-    pub fn config_for_tool(
-        &self,
-        table: &TableSettings,
-        toolpath: &crate::toolpath_settings::ToolpathSettings,
-    ) -> StrategyConfig {
-        let mut c = self.config(table);
-        if let Ok(tool) = toolpath.mill_tool() {
-            c.tool.stickout_mm = tool.stickout_mm;
-            c.tool.tool_holder_diameter_mm = tool.holder_diameter_mm;
-        }
-        c
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -110,16 +89,6 @@ mod tests {
     fn defaults_are_the_geometry_defaults() {
         let c = StrategySettings::default().config(&TableSettings::default());
         assert_eq!(c, StrategyConfig::default());
-    }
-
-    #[test]
-    fn the_holder_comes_from_the_milling_tool() {
-        let mut toolpath = crate::toolpath_settings::ToolpathSettings::default();
-        toolpath.tools[0].stickout_mm = 40.0;
-        toolpath.tools[0].holder_diameter_mm = 32.0;
-        let c = StrategySettings::default().config_for_tool(&TableSettings::default(), &toolpath);
-        assert_eq!(c.tool.stickout_mm, 40.0);
-        assert_eq!(c.tool.tool_holder_diameter_mm, 32.0);
     }
 
     #[test]

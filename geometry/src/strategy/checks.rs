@@ -35,12 +35,6 @@ pub struct RegionChecks {
     /// Cut faces turned towards the tool (an undercut).
     pub undercut_faces: usize,
     pub deposit_watertight: bool,
-    /// Floor nodes where the tool holder (stickout and diameter of the
-    /// milling tool) would stand in the part or the table with the tip on
-    /// the floor: the cut cannot be milled along this axis (bar: 0).
-    pub holder_blocked_nodes: usize,
-    /// The worst such intrusion along the axis, mm.
-    pub holder_intrusion_mm: f64,
     pub ok: bool,
 }
 
@@ -105,7 +99,6 @@ pub(crate) fn region_checks(
     cut_faces: &[[Point3; 3]],
     prepared: Option<&ParryMesh>,
     cut: &CutShape,
-    holder: (usize, f64),
 ) -> RegionChecks {
     let tool_from_machine = machine_from_tool.inverse();
     let (in_env, in_dep, outside) = points
@@ -189,12 +182,8 @@ pub(crate) fn region_checks(
     let watertight = deposit.triangles.is_empty() || deposit.topology().is_watertight();
     let n = points.len();
     let required = cut.torch_wall_deg;
-    let ok = in_env == n
-        && shadowed == 0
-        && undercut == 0
-        && min_wall >= required - 1e-6
-        && watertight
-        && holder.0 == 0;
+    let ok =
+        in_env == n && shadowed == 0 && undercut == 0 && min_wall >= required - 1e-6 && watertight;
     RegionChecks {
         points: n,
         points_in_envelope: in_env,
@@ -211,8 +200,6 @@ pub(crate) fn region_checks(
         required_wall_deg: required,
         undercut_faces: undercut,
         deposit_watertight: watertight,
-        holder_blocked_nodes: holder.0,
-        holder_intrusion_mm: holder.1,
         ok,
     }
 }

@@ -20,7 +20,6 @@
 
 mod checks;
 mod envelope;
-mod reach;
 mod solid;
 mod table;
 
@@ -49,11 +48,6 @@ pub struct ToolConfig {
     pub mill_flute_length_mm: f64,
     /// Diameter of the holder / collet nut above the flutes (mm).
     pub holder_diameter_mm: f64,
-    /// Tip to the tool holder's face (mm; `[[toolpath.tools]]` stickout_mm).
-    pub stickout_mm: f64,
-    /// Diameter of the tool holder from the stickout up, the spindle above
-    /// it taken as no wider (mm; `[[toolpath.tools]]` holder_diameter_mm).
-    pub tool_holder_diameter_mm: f64,
     /// PTA torch nozzle tip diameter (mm).
     pub nozzle_diameter_mm: f64,
     /// Half-width of the torch body above the nozzle (mm).
@@ -74,8 +68,6 @@ impl Default for ToolConfig {
             mill_diameter_mm: 4.0,
             mill_flute_length_mm: 12.0,
             holder_diameter_mm: 10.0,
-            stickout_mm: 25.0,
-            tool_holder_diameter_mm: 20.0,
             nozzle_diameter_mm: 6.0,
             torch_body_half_width_mm: 14.0,
             torch_body_height_mm: 30.0,
@@ -184,10 +176,6 @@ pub struct Candidate {
     pub access_axis: [f64; 3],
     /// Nominal volume inside the envelope on the search grid (mm³).
     pub estimated_removed_mm3: f64,
-    /// Search-grid floor nodes the tool holder cannot reach along this
-    /// axis (it would stand in the part or the table); a candidate with
-    /// any is taken only when no candidate is clear.
-    pub holder_blocked_nodes: usize,
 }
 
 /// The plan for one (possibly merged) region.
@@ -290,14 +278,6 @@ fn check_range(
 }
 
 impl StrategyConfig {
-    /// The milling tool's holder as the reach check sees it.
-    pub(crate) fn holder(&self) -> reach::Holder {
-        reach::Holder {
-            radius_mm: self.tool.tool_holder_diameter_mm / 2.0,
-            stickout_mm: self.tool.stickout_mm,
-        }
-    }
-
     /// The cut's wall angle and floor from the tools.
     ///
     /// Every body above the tool tip must clear a cone that flares at the
@@ -314,7 +294,6 @@ impl StrategyConfig {
             "a positive diameter (mm)",
         )?;
         for (name, v) in [
-            ("stickout_mm", t.stickout_mm),
             ("mill_flute_length_mm", t.mill_flute_length_mm),
             ("torch_standoff_mm", t.torch_standoff_mm),
             ("torch_body_height_mm", t.torch_body_height_mm),
@@ -323,7 +302,6 @@ impl StrategyConfig {
         }
         for (name, v) in [
             ("holder_diameter_mm", t.holder_diameter_mm),
-            ("tool_holder_diameter_mm", t.tool_holder_diameter_mm),
             ("nozzle_diameter_mm", t.nozzle_diameter_mm),
             ("torch_body_half_width_mm", t.torch_body_half_width_mm),
         ] {
@@ -382,9 +360,7 @@ impl StrategyConfig {
                 t.torch_body_half_width_mm,
                 t.torch_standoff_mm + t.torch_body_height_mm,
             ));
-        let wall = torch
-            .max(need(t.holder_diameter_mm / 2.0, t.mill_flute_length_mm))
-            .max(need(t.tool_holder_diameter_mm / 2.0, t.stickout_mm));
+        let wall = torch.max(need(t.holder_diameter_mm / 2.0, t.mill_flute_length_mm));
         check_range(
             "tool (derived wall angle)",
             wall,
@@ -542,27 +518,18 @@ fn orient(
                 config,
             )?;
             let removed = floor.nominal_volume_above(&nominal.shape, &mft);
-            let (blocked, _) =
-                reach::holder_blocked(&nominal.mesh, &floor, &mft, config.holder(), &config.table);
             Some(Candidate {
                 kind,
                 a_deg: a,
                 b_deg: b,
                 access_axis: [axis.x, axis.y, axis.z],
                 estimated_removed_mm3: removed,
-                holder_blocked_nodes: blocked,
             })
         })
         .collect();
-    // The smallest cut the whole tool reaches; when none is reachable, the
-    // least blocked (the region's checks then refuse the plan, naming it).
     let best = scored
         .iter()
-        .min_by(|x, y| {
-            x.holder_blocked_nodes
-                .cmp(&y.holder_blocked_nodes)
-                .then(x.estimated_removed_mm3.total_cmp(&y.estimated_removed_mm3))
-        })
+        .min_by(|x, y| x.estimated_removed_mm3.total_cmp(&y.estimated_removed_mm3))
         .copied()
         .ok_or(StrategyError::NoOrientation {
             id,
@@ -592,54 +559,6 @@ fn orient(
         floor,
         candidates: scored,
     })
-}
-
-/// The ideal cut of one damage, as a measure (not a plan): the union of
-/// the tool's cones (floor, wall angle and margin of `config`'s tools) over
-/// every point of the truly missing material `missing_in_machine` (F0,
-/// e.g. voxel centres of the removed volume), intersected with the nominal,
-/// along the best of `axes` (the table orientations the region could be cut
-/// in). What no plan made from a scan can beat with these tools; a plan's
-/// deposit over this says how much sound material it cuts.
-pub fn ideal_cut_mm3(
-    nominal_in_machine: &TriMesh,
-    missing_in_machine: &[Point3],
-    axes: &[Vector3],
-    config: &StrategyConfig,
-) -> Result<f64, StrategyError> {
-    let cut = config.cut_shape()?;
-    let (mesh, _) = prepare_nominal(nominal_in_machine, config.max_hole_edges)?;
-    let shape = ParryMesh::with_flags(
-        mesh.vertices.clone(),
-        mesh.triangles.clone(),
-        TriMeshFlags::ORIENTED,
-    )
-    .map_err(|e| StrategyError::Boolean {
-        what: "nominal".into(),
-        status: format!("{e:?}"),
-    })?;
-    let nominal = Nominal {
-        volume_mm3: mesh.signed_volume(),
-        mesh,
-        shape,
-    };
-    let best = axes
-        .par_iter()
-        .filter_map(|axis| {
-            let axis = axis.try_normalize(1e-9)?;
-            let (mft, floor) = envelope_along(
-                &nominal,
-                missing_in_machine,
-                &axis,
-                &cut,
-                config.grid_mm,
-                Facets::NodesOnly,
-                config,
-            )?;
-            Some(floor.nominal_volume_above(&nominal.shape, &mft))
-        })
-        .reduce(|| f64::INFINITY, f64::min);
-    Ok(if best.is_finite() { best } else { 0.0 })
 }
 
 /// A region being planned: its inputs (merged) and its orientation.
@@ -750,13 +669,6 @@ pub fn plan(
         .map(|w| {
             let deposit_mesh = w.deposit.to_mesh();
             let cut_faces = w.deposit.faces_from(&w.envelope);
-            let holder = reach::holder_blocked(
-                &nominal.mesh,
-                &w.oriented.floor,
-                &w.oriented.machine_from_tool,
-                config.holder(),
-                &config.table,
-            );
             let checks = checks::region_checks(
                 &w.points,
                 &nominal,
@@ -766,7 +678,6 @@ pub fn plan(
                 &cut_faces,
                 prepared_shape.as_ref(),
                 &cut,
-                holder,
             );
             let mut merged_ids = w.ids.clone();
             merged_ids.sort_unstable();

@@ -5,7 +5,6 @@
 //! rasters, as in the thesis's Aplus paths), arc off on every travel move,
 //! a dwell between layers, the torch at its standoff above the layer below.
 
-use super::fit;
 use super::grid::{self, Grid};
 use super::{region_grid, Op, PosedRegion, RegionStats, ToolpathConfig, ToolpathError};
 use crate::math::Point3;
@@ -121,30 +120,8 @@ pub(crate) fn plan(
                 p: None,
                 what: "arc on",
             });
-            // The bead's path in few moves: a bead is millimetres wide, so
-            // 0.01 mm of chord error is far inside its placement tolerance.
-            let run: Vec<Point3> = path
-                .iter()
-                .map(|&(x, y)| Point3::new(x, y, z_torch))
-                .collect();
-            let tol = fit::Tol {
-                chord: 0.01,
-                below_floor: 0.0,
-                arcs: true,
-            };
-            let mut from = run[0];
-            for seg in fit::fit(&run, tol, None) {
-                ops.push(match seg {
-                    fit::Seg::Line(p) => Op::Feed(p, dc.feed_mm_per_min),
-                    fit::Seg::Arc { end, center, ccw } => Op::Arc {
-                        start: from,
-                        end,
-                        center,
-                        ccw,
-                        feed: dc.feed_mm_per_min,
-                    },
-                });
-                from = seg.end();
+            for &(x, y) in &path[1..] {
+                ops.push(Op::Feed(Point3::new(x, y, z_torch), dc.feed_mm_per_min));
             }
             // Arc-off sequence: arc off, gas post-flow, gas off, pilot off.
             ops.push(Op::Cell {

@@ -11,7 +11,6 @@
 
 use rayon::prelude::*;
 
-use super::fit;
 use super::grid::{self, DropCutter, Grid};
 use super::{
     region_grid, stock_heights, Op, PosedRegion, RegionStats, ToolpathConfig, ToolpathError,
@@ -144,84 +143,20 @@ pub(crate) fn plan(
                 field: &[f64],
                 row_step: usize,
                 stats: &mut RegionStats| {
-        // Zig-zag rows from +y to -y: a row joins the one before it by a
-        // step along the wall when the step stays inside the work area, so
-        // a level is a few passes with one ramp each instead of one pass
-        // and one ramp per row. Rows alternate climb and conventional
-        // milling; the wall and floor finishing passes are all climb.
-        let pitch = row_step as f64 * g.cell;
-        // Inside the work area, or on its rim to within 0.05 mm of the
-        // field (height over the clamp or distance past reach, both mm):
-        // a link along the rim rides the clamp by at most that much.
-        let inside = |x: f64, y: f64| {
-            g.nearest(x, y)
-                .is_some_and(|(i, j)| field[g.idx(i, j)] < 0.05)
-        };
-        let link_ok = |a: (f64, f64), b: (f64, f64)| {
-            let d = dist(a, b);
-            if d > 2.5 * pitch {
-                return false;
-            }
-            let n = (d / (g.cell / 2.0)).ceil().max(1.0) as usize;
-            (1..n).all(|k| {
-                let t = k as f64 / n as f64;
-                inside(a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t)
-            })
-        };
-        // Every chain that ended on the row before may take one segment of
-        // this row (the nearest it links to inside): rows split by an
-        // island (a dent the scan shows, a boss) keep one chain per side.
-        let mut chains: Vec<Vec<(f64, f64)>> = Vec::new();
-        let mut open: Vec<usize> = Vec::new();
-        let mut reverse = false;
+        // Rows from +y to -y, each cut towards +x: the uncut material is
+        // on the cutter's right, climb milling with an M3 spindle.
         let mut j = g.ny as isize - 1;
         while j >= 0 {
             let y = g.y0 + j as f64 * g.cell;
-            let mut segs = grid::row_segments(&g, field, j as usize);
-            segs.retain(|s| s.1 - s.0 > 1e-3);
-            if reverse {
-                segs.reverse();
-            }
-            let mut next_open = Vec::new();
-            for (xa, xb) in segs {
-                let (s, e) = if reverse {
-                    ((xb, y), (xa, y))
+            for (xa, xb) in grid::row_segments(&g, field, j as usize) {
+                let path = vec![(xa, y), (xb, y)];
+                if pass.emit(ops, &path, z, clamp) {
+                    stats.mill_passes += 1;
                 } else {
-                    ((xa, y), (xb, y))
-                };
-                let best = open
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, &c)| link_ok(chains[c][chains[c].len() - 1], s))
-                    .min_by(|a, b| {
-                        let da = dist(chains[*a.1][chains[*a.1].len() - 1], s);
-                        let db = dist(chains[*b.1][chains[*b.1].len() - 1], s);
-                        da.total_cmp(&db)
-                    })
-                    .map(|(k, &c)| (k, c));
-                match best {
-                    Some((k, c)) => {
-                        open.swap_remove(k);
-                        chains[c].push(s);
-                        chains[c].push(e);
-                        next_open.push(c);
-                    }
-                    None => {
-                        chains.push(vec![s, e]);
-                        next_open.push(chains.len() - 1);
-                    }
+                    stats.mill_skipped_passes += 1;
                 }
             }
-            open = next_open;
-            reverse = !reverse;
             j -= row_step as isize;
-        }
-        for path in chains {
-            if pass.emit(ops, &path, z, clamp) {
-                stats.mill_passes += 1;
-            } else {
-                stats.mill_skipped_passes += 1;
-            }
         }
     };
     for &z in &levels {
@@ -279,20 +214,10 @@ pub(crate) fn plan(
         .map(|k| footprint[k] && stock.v[k] > prepared_top.v[k] + 1e-3)
         .collect();
     if left.iter().any(|&b| b) {
-        // What the passes so far left (the twin's dexel sweep): the floor
-        // raster runs only where the cutter, at its drop-cutter height,
-        // would still take something off, not over the rim and the faces
-        // around the cut.
-        let mut machined = stock.clone();
-        let mut at: Option<Point3> = None;
-        simulate_ops(&ops, &mut machined, &mut at, radius, z_clear);
-        let mut simulated = ops.len();
-        let over = machined.max_filter_disk(radius);
         let dist = grid::distance_to_set(&g, &left);
         let field: Vec<f64> = (0..g.v.len())
             .map(|k| {
-                let f = finish.field.v[k];
-                if f.is_finite() && over.v[k] > f + 0.01 {
+                if finish.field.v[k].is_finite() {
                     dist.v[k] - radius
                 } else {
                     1.0
@@ -321,8 +246,21 @@ pub(crate) fn plan(
         // what stands above them, well inside the leftover bar (the
         // step-down).
         let rest_target = mc.finish_step_down_mm;
+        let mut machined = stock.clone();
+        let mut at: Option<Point3> = None;
+        let mut simulated = 0;
         for _round in 0..3 {
-            simulate_ops(&ops[simulated..], &mut machined, &mut at, radius, z_clear);
+            for op in &ops[simulated..] {
+                match op {
+                    Op::Rapid(p) | Op::Feed(p, _) => {
+                        let from = at.unwrap_or(*p);
+                        super::verify::sweep(&mut machined, &from, p, radius);
+                        at = Some(*p);
+                    }
+                    Op::SafeZ => at = at.map(|p| Point3::new(p.x, p.y, z_clear)),
+                    _ => {}
+                }
+            }
             simulated = ops.len();
             let spots = rest_positions(
                 &g,
@@ -363,48 +301,6 @@ pub(crate) fn plan(
     // The next region's table move runs with the spindle stopped.
     ops.push(Op::SpindleOff);
     Ok(ops)
-}
-
-/// Lowers `machined` under the cutter along `ops` (the twin's sweep), from
-/// `at`, the cutter's last position.
-fn simulate_ops(
-    ops: &[Op],
-    machined: &mut Grid,
-    at: &mut Option<Point3>,
-    radius: f64,
-    z_clear: f64,
-) {
-    let cell = machined.cell;
-    for op in ops {
-        match op {
-            Op::Rapid(p) | Op::Feed(p, _) => {
-                let from = at.unwrap_or(*p);
-                super::verify::sweep(machined, &from, p, radius);
-                *at = Some(*p);
-            }
-            Op::Arc {
-                start,
-                end,
-                center,
-                ccw,
-                ..
-            } => {
-                let seg = fit::Seg::Arc {
-                    end: *end,
-                    center: *center,
-                    ccw: *ccw,
-                };
-                let mut from = *start;
-                for p in fit::arc_points(start, &seg, cell / 2.0) {
-                    super::verify::sweep(machined, &from, &p, radius);
-                    from = p;
-                }
-                *at = Some(*end);
-            }
-            Op::SafeZ => *at = at.map(|p| Point3::new(p.x, p.y, z_clear)),
-            _ => {}
-        }
-    }
 }
 
 /// For every sample of the footprint where `machined` stands more than
@@ -526,46 +422,34 @@ struct Pass {
 impl Pass {
     /// One pass along `path` at level `z` (never below the clamp): rapid at
     /// clearance, rapid down to the ramp start, ramp in along the path
-    /// (back and forth when short; round and round a closed ring), the cut,
-    /// retract. Every run is fitted with few moves ([`fit`]) that stay on the
-    /// clamp. Returns false (and emits nothing) for a path too short to ramp
-    /// on.
+    /// (back and forth when short), back to the start, the cut, retract.
+    /// Returns false (and emits nothing) for a path too short to ramp on.
     fn emit(&self, ops: &mut Vec<Op>, path: &[(f64, f64)], z: f64, clamp: &Clamp) -> bool {
         let zc = |p: (f64, f64)| z.max(clamp.at(p.0, p.1));
-        let closed = path.len() > 3 && dist(path[0], path[path.len() - 1]) < 1e-9;
         let mut pts = refine(&densify(path, self.spacing), &zc);
-        // Samples closer than the controller's resolution (a contour
+        // Samples closer than the post's 0.1 µm resolution (a contour
         // through a grid sample crosses two cell edges at the same point)
         // would post as a vertical move: a plunge where it descends.
-        pts.dedup_by(|b, a| dist(*a, *b) < fit::MIN_SEGMENT_MM);
-        if closed && pts.len() > 1 && dist(pts[0], pts[pts.len() - 1]) > 1e-9 {
-            pts.push(pts[0]);
-        }
+        pts.dedup_by(|b, a| dist(*a, *b) < 1e-4);
         let length: f64 = pts.windows(2).map(|w| dist(w[0], w[1])).sum();
-        if length < 0.05 || pts.len() < 2 {
+        if length < 0.05 {
             return false;
         }
-        let n = pts.len();
         let cut: Vec<Point3> = pts.iter().map(|&p| Point3::new(p.0, p.1, zc(p))).collect();
         let start_z = (cut[0].z + self.entry_above).min(self.z_clear);
         ops.push(Op::Rapid(Point3::new(cut[0].x, cut[0].y, self.z_clear)));
-        let ramp_start = Point3::new(cut[0].x, cut[0].y, start_z);
-        ops.push(Op::Rapid(ramp_start));
-        // Ramp: walk the path, descending at the ramp angle, until the ramp
-        // reaches the cut height: forwards and backwards on an open path,
-        // round on a closed one (a helix on a short ring).
+        ops.push(Op::Rapid(Point3::new(cut[0].x, cut[0].y, start_z)));
+        // Ramp: walk the path forwards and backwards, descending at the
+        // ramp angle, until the ramp reaches the cut height.
         let mut zr = start_z;
         let mut at = 0usize;
         let mut forward = true;
         let mut guard = 0;
-        let mut ramp: Vec<Point3> = vec![ramp_start];
+        let mut ramp: Vec<Point3> = Vec::new();
         while zr > cut[at].z + 1e-9 && guard < 100_000 {
             guard += 1;
-            if closed && at + 1 >= n {
-                at = 0;
-            }
             let next = if forward {
-                if at + 1 >= n {
+                if at + 1 >= cut.len() {
                     forward = false;
                     continue;
                 }
@@ -600,8 +484,9 @@ impl Pass {
                 );
                 // A ramp that reaches the cut at the span's end (t = 1 up to
                 // rounding) goes straight on: a second point on the same
-                // spot would be a vertical feed into material, a plunge.
-                if dist((x, y), pts[next]) > fit::MIN_SEGMENT_MM {
+                // spot, posted to 4 decimals, would be a vertical feed of a
+                // few 0.1 µm into material, i.e. a plunge.
+                if dist((x, y), pts[next]) > 1e-4 {
                     let zl = z.max(clamp.at(x, y));
                     ramp.push(Point3::new(x, y, zl));
                 }
@@ -614,49 +499,18 @@ impl Pass {
             ramp.push(Point3::new(pts[next].0, pts[next].1, zr.max(cut[next].z)));
             at = next;
         }
-        let floor = |x: f64, y: f64| z.max(clamp.at(x, y));
-        let tol = fit::Tol {
-            chord: 0.002,
-            below_floor: 0.002,
-            arcs: true,
-        };
-        let floor: &dyn Fn(f64, f64) -> f64 = &floor;
-        let emit_run = |ops: &mut Vec<Op>, run: &[Point3], feed: f64| {
-            if run.len() < 2 {
-                return;
-            }
-            let mut from = run[0];
-            for seg in fit::fit(run, tol, Some(floor)) {
-                ops.push(match seg {
-                    fit::Seg::Line(p) => Op::Feed(p, feed),
-                    fit::Seg::Arc { end, center, ccw } => Op::Arc {
-                        start: from,
-                        end,
-                        center,
-                        ccw,
-                        feed,
-                    },
-                });
-                from = seg.end();
-            }
-        };
-        emit_run(ops, &ramp, self.plunge);
-        let end = if closed {
-            // Once round from where the ramp reached the cut.
-            let ring: Vec<Point3> = if at == 0 || at + 1 >= n {
-                cut.clone()
-            } else {
-                cut[at..].iter().chain(&cut[1..=at]).copied().collect()
-            };
-            emit_run(ops, &ring, self.feed);
-            ring[ring.len() - 1]
-        } else {
-            // Back to the start along the ramped track, at cut height.
-            let back: Vec<Point3> = (0..=at).rev().map(|k| cut[k]).collect();
-            emit_run(ops, &back, self.feed);
-            emit_run(ops, &cut, self.feed);
-            cut[n - 1]
-        };
+        for p in ramp {
+            ops.push(Op::Feed(p, self.plunge));
+        }
+        // Back to the start along the ramped track, at cut height.
+        for k in (0..at).rev() {
+            ops.push(Op::Feed(cut[k], self.feed));
+        }
+        let kept = simplify(&cut);
+        for p in kept.into_iter().skip(1) {
+            ops.push(Op::Feed(p, self.feed));
+        }
+        let end = *cut.last().unwrap_or(&cut[0]);
         ops.push(Op::Rapid(Point3::new(end.x, end.y, self.z_clear)));
         true
     }
@@ -709,5 +563,27 @@ fn refine(pts: &[(f64, f64)], zc: &impl Fn((f64, f64)) -> f64) -> Vec<(f64, f64)
     for w in pts.windows(2) {
         split(w[0], w[1], zc(w[0]), zc(w[1]), zc, 0, &mut out);
     }
+    out
+}
+
+/// Drops interior points on a straight, level run (same z, collinear).
+fn simplify(p: &[Point3]) -> Vec<Point3> {
+    if p.len() <= 2 {
+        return p.to_vec();
+    }
+    let mut out = vec![p[0]];
+    for k in 1..p.len() - 1 {
+        let (a, b, c) = (out[out.len() - 1], p[k], p[k + 1]);
+        let level = (a.z - b.z).abs() < 1e-6 && (b.z - c.z).abs() < 1e-6;
+        let ab = b - a;
+        let bc = c - b;
+        let cross = ab.x * bc.y - ab.y * bc.x;
+        let collinear = cross.abs() <= 1e-9 * ab.norm().max(1e-9) * bc.norm().max(1e-9) * 1e3
+            && ab.dot(&bc) > 0.0;
+        if !(level && collinear) {
+            out.push(b);
+        }
+    }
+    out.push(p[p.len() - 1]);
     out
 }

@@ -22,7 +22,6 @@
 
 pub mod cases;
 mod deposit;
-mod fit;
 pub(crate) mod grid;
 mod mill;
 pub mod post;
@@ -762,15 +761,6 @@ pub(crate) enum Op {
     },
     Rapid(Point3),
     Feed(Point3, f64),
-    /// Level arc in the XY plane from `start` (where the previous move
-    /// ended) to `end` about `center` (G3 counter-clockwise, G2 clockwise).
-    Arc {
-        start: Point3,
-        end: Point3,
-        center: Point3,
-        ccw: bool,
-        feed: f64,
-    },
     Dwell(f64),
     SpindleOn(f64),
     SpindleOff,

@@ -286,34 +286,7 @@ fn body(
             num(q.z - offset[2])
         )
     };
-    // The posted position, to leave out moves that go nowhere (a block
-    // shorter than the controller's resolution is a stop, not a move).
-    let mut posted: Option<String> = None;
-    let mut at_safe = true;
     for op in ops {
-        let target = match op {
-            Op::Rapid(q) | Op::Feed(q, _) => Some(xyz(q)),
-            Op::Arc { end, .. } => Some(xyz(end)),
-            _ => None,
-        };
-        if let Some(t) = &target {
-            if posted.as_ref() == Some(t) {
-                continue;
-            }
-            posted = Some(t.clone());
-            at_safe = false;
-        }
-        match op {
-            Op::SafeZ if at_safe => continue,
-            Op::SafeZ => {
-                at_safe = true;
-                posted = None;
-            }
-            Op::Table { .. } => posted = None,
-            // A comment opens a new section: its own retract stays.
-            Op::Comment(_) => at_safe = false,
-            _ => {}
-        }
         match op {
             Op::Comment(c) => {
                 let _ = writeln!(text, "({})", comment_text(c));
@@ -338,23 +311,6 @@ fn body(
                     let _ = writeln!(text, "G1 {} F{}", xyz(q), num(*f));
                 } else {
                     let _ = writeln!(text, "G1 {}", xyz(q));
-                }
-            }
-            Op::Arc {
-                start,
-                end,
-                center,
-                ccw,
-                feed: f,
-            } => {
-                let g = if *ccw { "G3" } else { "G2" };
-                // I/J: the centre relative to the start (G91.1, the default).
-                let ij = format!("I{} J{}", num(center.x - start.x), num(center.y - start.y));
-                if *f != feed {
-                    feed = *f;
-                    let _ = writeln!(text, "{g} {} {ij} F{}", xyz(end), num(*f));
-                } else {
-                    let _ = writeln!(text, "{g} {} {ij}", xyz(end));
                 }
             }
             Op::Dwell(s) => {
@@ -385,9 +341,7 @@ fn body(
     if mill && spindle_on {
         let _ = writeln!(text, "M{}", p.spindle_off);
     }
-    if !at_safe {
-        let _ = writeln!(text, "G53 G0 Z{}", num(cfg.safe_z_mm));
-    }
+    let _ = writeln!(text, "G53 G0 Z{}", num(cfg.safe_z_mm));
     let _ = writeln!(text, "G0 A0 B0 (table home)");
     let _ = writeln!(text, "M{}", p.program_end);
     text

@@ -77,18 +77,6 @@ pub struct ProgramSummary {
     pub moves: usize,
     pub length_mm: f64,
     pub est_time_s: f64,
-    /// Of `est_time_s`: moves at a feed (the cut, ramps, beads), s.
-    #[serde(default)]
-    pub feed_time_s: f64,
-    /// Of `est_time_s`: rapids and table moves (air), s.
-    #[serde(default)]
-    pub rapid_time_s: f64,
-    /// Circular moves (G2/G3).
-    #[serde(default)]
-    pub arcs: usize,
-    /// Linear moves shorter than the controller's resolution (bar: 0).
-    #[serde(default)]
-    pub short_moves: usize,
 }
 
 /// verify.json.
@@ -122,18 +110,6 @@ impl VerifyReport {
         }
         if m.plunges > 0 {
             f.push(format!("{} plunges", m.plunges));
-        }
-        for (name, p) in [
-            ("mill", &self.mill_program),
-            ("deposit", &self.deposit_program),
-        ] {
-            if p.short_moves > 0 {
-                f.push(format!(
-                    "{name}: {} moves shorter than {} mm (the controller's resolution)",
-                    p.short_moves,
-                    super::fit::MIN_SEGMENT_MM
-                ));
-            }
         }
         let d = &self.deposit;
         if d.coverage < 0.99 {
@@ -250,22 +226,7 @@ pub(crate) fn summary(p: &Program, cfg: &ToolpathConfig) -> ProgramSummary {
                     rotary_rate.min(cfg.rotary_rapid_deg_per_min),
                     cfg.rotary_accel_deg_per_s2,
                 );
-                let t = linear_t.max(rotary_t);
-                s.est_time_s += t;
-                match m.kind {
-                    MoveKind::Rapid => s.rapid_time_s += t,
-                    _ => s.feed_time_s += t,
-                }
-                if matches!(m.kind, MoveKind::Arc { .. }) {
-                    s.arcs += 1;
-                } else if length < super::fit::MIN_SEGMENT_MM
-                    && rotary < 1e-9
-                    // A rapid to where the axes already are (the table
-                    // commanded to the pose it is in) moves nothing.
-                    && !(m.kind == MoveKind::Rapid && length < 1e-12)
-                {
-                    s.short_moves += 1;
-                }
+                s.est_time_s += linear_t.max(rotary_t);
             }
             Event::Dwell { seconds, .. } => s.est_time_s += seconds,
             _ => {}
