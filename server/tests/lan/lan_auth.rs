@@ -145,7 +145,7 @@ async fn unknown_names_cost_what_known_names_cost() {
     };
     let known = median("ana").await;
     let unknown = median("nobody-at-all").await;
-    // Before: ~2 ms against ~40 ms. Both now verify one argon2 hash.
+    // Both verify one argon2 hash, so an unknown name costs what a known one does.
     assert!(
         unknown * 3 > known && known * 3 > unknown,
         "known {known:?}, unknown {unknown:?}"
